@@ -1,0 +1,63 @@
+"""The one interface every estimator implements.
+
+An estimator is a stateful tracker. Each epoch it is handed that epoch's TOA samples
+(whatever arrived: receivers may be missing) and the velocity commands the mobile
+sensors executed over the previous epoch (known inputs for their prediction), and it
+returns an Estimate of the target and of every mobile sensor. Its prior (last estimate,
+velocity, prediction box) is its own state. The offline simulator and the fusion service
+call it the same way.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model import TARGET_ID, EpochData, Estimate
+from ..scenario import EstimatorSpec, Scenario
+
+
+@dataclass(frozen=True)
+class TrackerSetup:
+    """What an estimator knows before the first epoch."""
+
+    dimension: int
+    signal_speed: float  # c (m/s); TOAs are scaled by it so the solver sees metres
+    epoch_interval: float  # dT (s)
+    mobile_ids: tuple[str, ...]
+    mobile_starts: dict[str, np.ndarray]  # known deployment positions of the mobiles
+    settings: EstimatorSpec
+    target: str = TARGET_ID
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> TrackerSetup:
+        ids = tuple(sc.mobile_ids)
+        return cls(dimension=sc.dimension, signal_speed=sc.signal_speed,
+                   epoch_interval=sc.epoch_interval, mobile_ids=ids,
+                   mobile_starts={k: m.start.copy() for k, m in zip(ids, sc.mobiles)},
+                   settings=sc.estimator)
+
+
+class Estimator(ABC):
+    """Base class: subclasses implement `step`."""
+
+    name: str = "?"
+
+    def __init__(self, setup: TrackerSetup):
+        self.setup = setup
+
+    @abstractmethod
+    def step(self, data: EpochData, controls: dict[str, np.ndarray],
+             expected: Iterable[str] | None = None) -> Estimate:
+        """Estimate epoch `data.epoch`.
+
+        controls: mobile id -> velocity commanded over the previous epoch (may be empty).
+        expected: receivers that should have reported; those absent are listed in
+            Estimate.missing and make a successful solve "degraded" instead of "ok".
+        """
+
+    def reset(self) -> None:
+        """Forget all state (start of a new Monte Carlo run)."""
