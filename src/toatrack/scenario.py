@@ -100,6 +100,7 @@ class NavigationSpec:
     capture_radius: float  # capture: range at which the target counts as caught (m)
     delta: str  # reading of delta in eq. (8)
     range_gain: float  # keep-distance: 1/s of range error corrected per second
+    max_lead: float  # |K delta^3| is clamped to this (rad) so the sensor never turns away
 
 
 @dataclass(frozen=True)
@@ -374,6 +375,7 @@ def parse_scenario(raw: dict, source: str = "") -> Scenario:
         capture_radius=v.number("capture_radius", 0.5, low=0.0, low_open=True),
         delta=v.string("delta", "los-rotation", choices=DELTA_READINGS),
         range_gain=v.number("range_gain", 0.5, low=0.0),
+        max_lead=v.number("max_lead", 0.785, low=0.0, high=1.5),
     )
     v.finish()
 

@@ -37,7 +37,7 @@ class TrackerSetup:
         ids = tuple(sc.mobile_ids)
         return cls(dimension=sc.dimension, signal_speed=sc.signal_speed,
                    epoch_interval=sc.epoch_interval, mobile_ids=ids,
-                   mobile_starts={k: m.start.copy() for k, m in zip(ids, sc.mobiles)},
+                   mobile_starts={k: m.start.copy() for k, m in zip(ids, sc.mobiles, strict=True)},
                    settings=sc.estimator)
 
 
@@ -59,5 +59,6 @@ class Estimator(ABC):
             Estimate.missing and make a successful solve "degraded" instead of "ok".
         """
 
+    @abstractmethod
     def reset(self) -> None:
         """Forget all state (start of a new Monte Carlo run)."""
