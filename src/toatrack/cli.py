@@ -1,0 +1,271 @@
+"""The `toatrack` command: offline studies (simulate, sweep) and the distributed system
+(launch, and one sub-command per service). Contracts: design.md §6."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SERVICES = ("router", "target", "anchor", "mobile", "fusion", "navigator", "recorder")
+DEFAULT_ESTIMATORS = "kalman,mma,mma-joint,wmma,wmma-separate"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SERVICES:
+        module = importlib.import_module(f"toatrack.services.{argv[0]}.__main__")
+        return int(module.main(argv[1:]) or 0)
+    if argv and argv[0] == "launch":
+        from . import launch
+
+        return int(launch.main(argv[1:]) or 0)
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    from .scenario import ScenarioError
+
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        print(f"toatrack: bad scenario: {exc}", file=sys.stderr)
+        return 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="toatrack", description=__doc__)
+    sub = p.add_subparsers(metavar="COMMAND")
+
+    def common(sp):
+        sp.add_argument("scenario", help="scenario file or bundled name (example1 .. example5)")
+        sp.add_argument("--estimators", default=DEFAULT_ESTIMATORS,
+                        help=f"comma-separated (default {DEFAULT_ESTIMATORS})")
+        sp.add_argument("--runs", type=int, default=20, help="Monte Carlo runs (default 20)")
+        sp.add_argument("--seed", type=int, default=None,
+                        help="first seed; run r uses seed+r (default: the scenario's)")
+        sp.add_argument("--epochs", type=int, default=None, help="override the epoch count")
+        sp.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a scenario field, e.g. noise.multipath_db=14")
+        sp.add_argument("--workers", type=int, default=None,
+                        help="processes for the Monte Carlo runs (default: all cores)")
+        sp.add_argument("--json", type=Path, default=None, help="write metrics JSON here")
+        sp.add_argument("--plot", type=Path, default=None, help="write a PNG figure here")
+
+    s = sub.add_parser("simulate", help="offline closed loop, Monte Carlo")
+    common(s)
+    s.add_argument("--rrd", type=Path, default=None,
+                   help="write a Rerun recording of run 0 (of --rrd-estimator) here")
+    s.add_argument("--rrd-estimator", default=None,
+                   help="estimator recorded by --rrd (default: wmma if run, else the first)")
+    s.set_defaults(func=cmd_simulate)
+
+    w = sub.add_parser("sweep", help="RMSE against one scenario parameter (Fig. 5)")
+    common(w)
+    w.add_argument("--param", default="noise.multipath_db", help="scenario field to sweep")
+    w.add_argument("--values", default="10,14,18,22,26,30", help="comma-separated values")
+    w.set_defaults(func=cmd_sweep)
+
+    ls = sub.add_parser("scenarios", help="list the bundled scenarios")
+    ls.set_defaults(func=cmd_scenarios)
+
+    for name in ("launch", *SERVICES):
+        sub.add_parser(name, help=f"distributed system: {name} (see `toatrack {name} -h`)",
+                       add_help=False)
+    return p
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _load(args):
+    from .scenario import load_scenario
+
+    overrides = list(args.set)
+    if args.epochs is not None:
+        overrides.append(f"epochs={args.epochs}")
+    return load_scenario(args.scenario, overrides=overrides)
+
+
+def _estimator_list(text: str) -> list[str]:
+    from .estimators import ESTIMATOR_NAMES
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in ESTIMATOR_NAMES]
+    if bad or not names:
+        raise SystemExit(f"toatrack: unknown estimator(s) {', '.join(bad) or '(none)'}; "
+                         f"choose from {', '.join(ESTIMATOR_NAMES)}")
+    return names
+
+
+def _progress(total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="run", file=sys.stderr, dynamic_ncols=True)
+
+
+def _pcrb(sc):
+    """(per-epoch bound, scalar) or (None, None) where the bound does not exist."""
+    from .pcrb import pcrb_rmse
+
+    curve = pcrb_rmse(sc)
+    if curve is None:
+        return None, None
+    curve = np.asarray(curve, dtype=float)
+    if not np.all(np.isfinite(curve)):
+        return None, None
+    return curve, float(np.sqrt(np.mean(curve**2)))
+
+
+def _fmt(x, digits=3):
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}f}"
+    return str(x)
+
+
+def print_table(summaries: dict, pcrb_m: float | None, runs: int, seed: int) -> None:
+    head = ("estimator", "target RMSE m", "mobile RMSE m", "capture ep", "capture %",
+            "final range m", "solve p50 ms", "solve p95 ms")
+    rows = []
+    for name, b in summaries.items():
+        rate = b.get("capture_rate")
+        rows.append((name, _fmt(b["target_rmse_m"]), _fmt(b["mobile_rmse_m"]),
+                     _fmt(b["capture_epoch"]), "-" if rate is None else f"{100 * rate:.0f}",
+                     _fmt(b["final_range_m"], 2), _fmt(b["solve_ms_p50"], 2),
+                     _fmt(b["solve_ms_p95"], 2)))
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    line = "  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True))
+    print(line)
+    print("  ".join("-" * w for w in widths))
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)))
+    print(f"PCRB (target, exact likelihood): {_fmt(pcrb_m)} m   "
+          f"runs: {runs}, seeds {seed}..{seed + runs - 1}")
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_scenarios(args) -> int:
+    from .scenario import bundled_scenarios, load_scenario
+
+    for name in bundled_scenarios():
+        print(f"{name:15s} {load_scenario(name).description}")
+    return 0
+
+
+def run_study(sc, estimators, runs, seed, workers, desc):
+    from .simulator import monte_carlo, resolve_kalman, summarize
+
+    sc = resolve_kalman(sc, estimators)
+    with _progress(runs * len(estimators), desc) as bar:
+        traces = monte_carlo(sc, estimators, runs, seed, workers=workers, progress=bar.update)
+    summaries = {n: summarize(traces[n], sc.navigation.capture_radius) for n in estimators}
+    return sc, traces, summaries
+
+
+def cmd_simulate(args) -> int:
+    sc = _load(args)
+    estimators = _estimator_list(args.estimators)
+    seed = sc.seed if args.seed is None else args.seed
+    t0 = time.perf_counter()
+    sc, traces, summaries = run_study(sc, estimators, args.runs, seed, args.workers,
+                                      f"simulate {sc.name}")
+    curve, pcrb_m = _pcrb(sc)
+    for b in summaries.values():
+        b.update({"pcrb_rmse_m": pcrb_m, "runs": args.runs, "seed": seed})
+    print_table(summaries, pcrb_m, args.runs, seed)
+    print(f"wall time {time.perf_counter() - t0:.1f} s")
+    result = {
+        "scenario": sc.name, "source": sc.source, "overrides": args.set, "epochs": sc.epochs,
+        "runs": args.runs, "seed": seed, "pcrb_rmse_m": pcrb_m,
+        "pcrb_by_epoch_m": None if curve is None else curve.tolist(),
+        "kalman_process_noise": sc.estimator.kalman_process_noise,
+        "estimators": summaries,
+    }
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+        print(f"metrics: {args.json}")
+    if args.plot:
+        from .plots import simulate_figure
+
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        simulate_figure(args.plot, sc, traces, summaries, curve, args.runs)
+        print(f"plot: {args.plot}")
+    if args.rrd:
+        from .recording import RunRecording
+        from .simulator import simulate_run
+
+        name = args.rrd_estimator or ("wmma" if "wmma" in estimators else estimators[0])
+        args.rrd.parent.mkdir(parents=True, exist_ok=True)
+        with RunRecording(f"{sc.name}-{name}-seed{seed}", args.rrd, dimension=sc.dimension,
+                          capture_radius=sc.navigation.capture_radius) as rec:
+            simulate_run(sc, name, seed=seed, recording=rec)
+        print(f"recording: {args.rrd} ({name}, seed {seed}); open with: rerun {args.rrd}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .scenario import ScenarioError
+
+    base = _load(args)
+    estimators = _estimator_list(args.estimators)
+    seed = base.seed if args.seed is None else args.seed
+    values = []
+    for v in args.values.split(","):
+        v = v.strip()
+        try:
+            values.append(json.loads(v))
+        except json.JSONDecodeError:
+            values.append(v)
+    results = {n: [] for n in estimators}
+    blocks = []
+    pcrbs = []
+    for v in values:
+        try:
+            sc = base.with_overrides([f"{args.param}={v}"])
+        except ScenarioError as exc:
+            raise ScenarioError(f"--param {args.param}", str(exc)) from exc
+        sc, _, summaries = run_study(sc, estimators, args.runs, seed, args.workers,
+                                     f"{args.param}={v}")
+        _, pcrb_m = _pcrb(sc)
+        pcrbs.append(pcrb_m)
+        for n in estimators:
+            results[n].append(summaries[n]["target_rmse_m"])
+            summaries[n].update({"pcrb_rmse_m": pcrb_m, "runs": args.runs, "seed": seed})
+            for key in ("target_rmse_by_epoch_m", "mobile_rmse_by_epoch_m", "range_by_epoch_m"):
+                summaries[n].pop(key, None)
+        blocks.append({"value": v, "pcrb_rmse_m": pcrb_m, "estimators": summaries})
+    head = [args.param, *estimators, "PCRB"]
+    print("  ".join(f"{h:>14s}" for h in head))
+    for i, v in enumerate(values):
+        cells = [str(v), *(_fmt(results[n][i]) for n in estimators), _fmt(pcrbs[i])]
+        print("  ".join(f"{c:>14s}" for c in cells))
+    out = {"scenario": base.name, "param": args.param, "values": values, "runs": args.runs,
+           "seed": seed, "target_rmse_m": results, "pcrb_rmse_m": pcrbs, "points": blocks}
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2))
+        print(f"metrics: {args.json}")
+    if args.plot:
+        from .plots import sweep_figure
+
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        sweep_figure(args.plot, args.param, values, results, pcrbs,
+                     f"{base.name}: average target RMSE ({args.runs} runs per point)")
+        print(f"plot: {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

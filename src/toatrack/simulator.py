@@ -1,0 +1,229 @@
+"""The offline closed-loop simulator: world, measurements, estimator, navigator in one process.
+
+Each epoch j:
+  1. the world gives the true target y_j and mobiles z_j (world.py);
+  2. every anchor hears every emitter and each mobile hears the target (measurement.py);
+  3. the estimator turns the samples (and last epoch's commands) into an Estimate;
+  4. the navigator turns the Estimate into one velocity command per mobile;
+  5. the mobiles move under those commands to z_{j+1}.
+
+The estimator and navigator are the very objects the fusion and navigator services run.
+Monte Carlo run r uses seed `seed + r` for every estimator: the noise is a pure function
+of (seed, epoch, receiver, emitter), so estimators are compared on identical draws.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import metrics
+from .estimators import Estimator, for_scenario
+from .measurement import MeasurementModel
+from .model import TARGET_ID, Estimate, VelocityCommand
+from .navigation import CubicNavigator
+from .scenario import Scenario
+from .world import World
+
+
+@dataclass
+class RunTrace:
+    """Everything that happened in one closed-loop run."""
+
+    estimator: str
+    seed: int
+    truth_target: np.ndarray  # (E, m)
+    truth_mobiles: dict[str, np.ndarray]  # id -> (E, m)
+    estimates: list[Estimate] = field(default_factory=list)
+    commands: list[dict[str, VelocityCommand]] = field(default_factory=list)
+
+    @property
+    def est_target(self) -> np.ndarray:
+        return np.array([e.position for e in self.estimates])
+
+    def est_mobile(self, k: str) -> np.ndarray:
+        return np.array([e.mobiles[k] for e in self.estimates])
+
+    @property
+    def target_sq_err(self) -> np.ndarray:
+        return metrics.squared_errors(self.est_target, self.truth_target)
+
+    @property
+    def mobile_sq_err(self) -> np.ndarray:
+        """(E, M) squared error of each mobile's estimate."""
+        if not self.truth_mobiles:
+            return np.zeros((len(self.estimates), 0))
+        return np.stack([metrics.squared_errors(self.est_mobile(k), z)
+                         for k, z in self.truth_mobiles.items()], axis=1)
+
+    @property
+    def ranges(self) -> np.ndarray:
+        """(E, M) true target-to-mobile range."""
+        if not self.truth_mobiles:
+            return np.zeros((len(self.estimates), 0))
+        return np.stack([np.linalg.norm(z - self.truth_target, axis=1)
+                         for z in self.truth_mobiles.values()], axis=1)
+
+    @property
+    def solve_s(self) -> np.ndarray:
+        return np.array([e.solve_s for e in self.estimates])
+
+    @property
+    def solver_s(self) -> np.ndarray:
+        return np.array([e.solver_s for e in self.estimates])
+
+    @property
+    def statuses(self) -> list[str]:
+        return [e.status for e in self.estimates]
+
+
+def simulate_run(sc: Scenario, estimator_name: str, seed: int | None = None,
+                 estimator: Estimator | None = None, recording=None,
+                 epochs: int | None = None) -> RunTrace:
+    """One closed-loop run. `recording` (a recording.RunRecording) logs it to Rerun."""
+    seed = sc.seed if seed is None else seed
+    epochs = sc.epochs if epochs is None else epochs
+    world = World(sc)
+    model = MeasurementModel.from_scenario(sc, seed=seed)
+    est = estimator if estimator is not None else for_scenario(sc, estimator_name)
+    est.reset()
+    nav = CubicNavigator(sc.navigation, sc.epoch_interval,
+                         {k: m.max_speed for k, m in zip(sc.mobile_ids, sc.mobiles, strict=True)})
+    anchors = sc.anchor_positions()
+    expected = set(anchors) | set(sc.mobile_ids)
+    dim = sc.dimension
+    trace = RunTrace(estimator=estimator_name, seed=seed,
+                     truth_target=np.zeros((epochs, dim)),
+                     truth_mobiles={k: np.zeros((epochs, dim)) for k in sc.mobile_ids})
+    if recording is not None:
+        recording.log_anchors(anchors)
+    controls: dict[str, np.ndarray] = {}
+    for j in range(epochs):
+        t = world.epoch_time(j)
+        y, vy = world.target_state(j)
+        emitters = world.emitters(j)
+        t_emit = {e: model.emission_time(j, e, t) for e in emitters}
+        data = model.epoch_data(j, t, anchors, emitters, t_emit, TARGET_ID)
+        estimate = est.step(data, controls, expected)
+        cmds = nav.commands(estimate)
+        controls = {k: c.velocity for k, c in cmds.items()}
+
+        trace.truth_target[j] = y
+        for k in sc.mobile_ids:
+            trace.truth_mobiles[k][j] = emitters[k]
+        trace.estimates.append(estimate)
+        trace.commands.append(cmds)
+        if recording is not None:
+            _record_epoch(recording, j, emitters, y, vy, world, data, estimate, cmds)
+        world.advance_mobiles(controls)
+    return trace
+
+
+def _record_epoch(rec, j, emitters, y, vy, world, data, estimate, cmds) -> None:
+    rec.log_truth(j, TARGET_ID, y, vy)
+    for k, z in emitters.items():
+        if k != TARGET_ID:
+            rec.log_truth(j, k, z, world.vehicles[k].velocity)
+    for s in data.samples:
+        rec.log_toa(j, s.receiver, s.emitter, s.toa)
+    rec.log_estimate(j, estimate, truth_target=y,
+                     truth_mobiles={k: z for k, z in emitters.items() if k != TARGET_ID})
+    for c in cmds.values():
+        rec.log_command(j, c)
+    if estimate.status != "ok":
+        rec.log_event(f"epoch {j}: {estimate.status} {estimate.detail}".strip(),
+                      level="WARN", epoch=j)
+
+
+# --------------------------------------------------------------------------- Monte Carlo
+
+
+def resolve_kalman(sc: Scenario, estimators: Sequence[str]) -> Scenario:
+    """Fix the Kalman process noise once (searched if "auto") so worker processes agree."""
+    if "kalman" not in estimators or sc.estimator.kalman_process_noise is not None:
+        return sc
+    from .estimators.kalman import resolve_process_noise
+
+    q = resolve_process_noise(sc)
+    return sc.with_overrides([f"estimator.kalman_process_noise={q!r}"])
+
+
+_WORKER_ESTIMATORS: dict = {}
+
+
+def _run_task(sc: Scenario, name: str, seed: int) -> RunTrace:
+    """Worker entry: one run, reusing the compiled estimator of this process."""
+    key = (json.dumps(sc.raw, sort_keys=True, default=str), name)
+    est = _WORKER_ESTIMATORS.get(key)
+    if est is None:
+        if len(_WORKER_ESTIMATORS) > 16:
+            _WORKER_ESTIMATORS.clear()
+        est = _WORKER_ESTIMATORS[key] = for_scenario(sc, name)
+    return simulate_run(sc, name, seed=seed, estimator=est)
+
+
+def default_workers() -> int:
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def monte_carlo(sc: Scenario, estimators: Sequence[str], runs: int, seed: int,
+                workers: int | None = None,
+                progress: Callable[[int], None] | None = None) -> dict[str, list[RunTrace]]:
+    """`runs` closed-loop runs per estimator, seeds seed .. seed+runs-1 (paired)."""
+    sc = resolve_kalman(sc, estimators)
+    tasks = [(name, seed + r) for r in range(runs) for name in estimators]
+    out: dict[str, list[RunTrace | None]] = {n: [None] * runs for n in estimators}
+    workers = default_workers() if workers is None else workers
+    if workers <= 1 or len(tasks) == 1:
+        for name, s in tasks:
+            out[name][s - seed] = _run_task(sc, name, s)
+            if progress:
+                progress(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(_run_task, sc, name, s): (name, s) for name, s in tasks}
+            for fut in as_completed(futures):
+                name, s = futures[fut]
+                out[name][s - seed] = fut.result()
+                if progress:
+                    progress(1)
+    return out  # type: ignore[return-value]
+
+
+def summarize(traces: list[RunTrace], capture_radius: float) -> dict:
+    """design.md §6 metrics over runs and epochs, plus per-epoch RMSE curves."""
+    target_sq = np.stack([t.target_sq_err for t in traces])  # (R, E)
+    mobile_sq = np.stack([t.mobile_sq_err for t in traces])  # (R, E, M)
+    captures, finals = [], []
+    for t in traces:
+        r = t.ranges
+        if r.shape[1]:
+            closest = r.min(axis=1)
+            captures.append(metrics.capture_epoch(closest, capture_radius))
+            finals.append(float(closest[-1]))
+    caught = sorted(c for c in captures if c is not None)
+    # the median run's capture epoch; null when fewer than half of the runs capture
+    capture = caught[(len(captures) - 1) // 2] if len(caught) * 2 > len(captures) else None
+    solve = np.concatenate([t.solve_s for t in traces])
+    solver = np.concatenate([t.solver_s for t in traces])
+    block = metrics.accuracy_block(target_sq, mobile_sq, capture,
+                                   float(np.mean(finals)) if finals else None, solve)
+    statuses = [s for t in traces for s in t.statuses]
+    block.update({
+        "runs": len(traces),
+        "capture_rate": (sum(c is not None for c in captures) / len(captures)
+                         if captures else None),
+        "solver_share": float(solver.sum() / solve.sum()) if solve.sum() > 0 else None,
+        "status_counts": {s: statuses.count(s) for s in sorted(set(statuses))},
+        "target_rmse_by_epoch_m": np.sqrt(target_sq.mean(axis=0)).tolist(),
+        "mobile_rmse_by_epoch_m": (np.sqrt(mobile_sq.mean(axis=(0, 2))).tolist()
+                                   if mobile_sq.shape[2] else []),
+        "range_by_epoch_m": (np.stack([t.ranges.min(axis=1) for t in traces]).mean(axis=0)
+                             .tolist() if mobile_sq.shape[2] else []),
+    })
+    return block
