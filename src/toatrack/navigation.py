@@ -87,9 +87,9 @@ class CubicNavigator:
         heading = np.zeros_like(z)
         heading[0], heading[1] = math.cos(psi), math.sin(psi)
         vertical = np.zeros_like(z)
-        if len(z) == 3:
+        if len(z) == 3:  # safeguard 5
             vertical[2] = float(np.clip((y[2] + dt * v[2] - z[2]) / dt, -mu_max, mu_max))
-        budget = math.sqrt(max(mu_max**2 - vertical[2] ** 2, 0.0))
+        budget = math.sqrt(max(mu_max**2 - float(vertical @ vertical), 0.0))
 
         if s.mode == "capture":
             aim = y + dt * v - z  # where the target will be after this epoch
