@@ -1,0 +1,88 @@
+"""The offline closed loop and the `toatrack simulate` / `sweep` contracts (design.md §6)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from toatrack.cli import main
+from toatrack.scenario import load_scenario
+from toatrack.simulator import monte_carlo, simulate_run, summarize
+
+METRIC_KEYS = {"target_rmse_m", "mobile_rmse_m", "capture_epoch", "final_range_m",
+               "solve_ms_p50", "solve_ms_p95"}
+
+
+def test_a_run_is_a_pure_function_of_its_seed():
+    sc = load_scenario("example1", overrides=["epochs=12"])
+    a = simulate_run(sc, "wmma", seed=3)
+    b = simulate_run(sc, "wmma", seed=3)
+    c = simulate_run(sc, "wmma", seed=4)
+    assert np.array_equal(a.est_target, b.est_target)
+    assert np.array_equal(a.truth_mobiles["mobile/0"], b.truth_mobiles["mobile/0"])
+    assert not np.array_equal(a.est_target, c.est_target)
+
+
+def test_paired_runs_share_the_target_truth_and_the_first_epoch():
+    """Every estimator sees the same draws: at epoch 0 (same geometry everywhere) the
+    two joint estimators are fed identical samples; the target's truth is identical."""
+    sc = load_scenario("example1", overrides=["epochs=5"])
+    runs = monte_carlo(sc, ["mma-joint", "wmma"], runs=2, seed=10, workers=1)
+    for r in range(2):
+        a, b = runs["mma-joint"][r], runs["wmma"][r]
+        assert a.seed == b.seed == 10 + r
+        assert np.array_equal(a.truth_target, b.truth_target)
+        assert np.array_equal(a.truth_mobiles["mobile/0"][0], b.truth_mobiles["mobile/0"][0])
+
+
+def test_parallel_and_serial_monte_carlo_agree():
+    sc = load_scenario("example1", overrides=["epochs=6"])
+    serial = monte_carlo(sc, ["mma"], runs=2, seed=0, workers=1)
+    parallel = monte_carlo(sc, ["mma"], runs=2, seed=0, workers=2)
+    for s, p in zip(serial["mma"], parallel["mma"], strict=True):
+        assert np.allclose(s.est_target, p.est_target, atol=1e-9)
+
+
+def test_summary_has_the_contract_keys():
+    sc = load_scenario("example1", overrides=["epochs=8"])
+    runs = monte_carlo(sc, ["mma"], runs=2, seed=0, workers=1)
+    block = summarize(runs["mma"], sc.navigation.capture_radius)
+    assert METRIC_KEYS <= set(block)
+    sq = np.concatenate([t.target_sq_err for t in runs["mma"]])
+    assert block["target_rmse_m"] == pytest.approx(float(np.sqrt(sq.mean())))
+    assert len(block["target_rmse_by_epoch_m"]) == 8
+
+
+def test_simulate_cli_writes_json_and_plot(tmp_path, capsys):
+    out, png = tmp_path / "out.json", tmp_path / "fig.png"
+    rc = main(["simulate", "example1", "--estimators", "kalman,wmma", "--runs", "2",
+               "--epochs", "10", "--seed", "5", "--workers", "1", "--json", str(out),
+               "--plot", str(png)])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "wmma" in table and "kalman" in table and "PCRB" in table
+    data = json.loads(out.read_text())
+    assert data["runs"] == 2 and data["seed"] == 5
+    for name in ("kalman", "wmma"):
+        block = data["estimators"][name]
+        assert METRIC_KEYS | {"pcrb_rmse_m", "runs", "seed"} <= set(block)
+        assert block["runs"] == 2 and block["seed"] == 5
+    assert png.stat().st_size > 10_000
+
+
+def test_sweep_cli(tmp_path, capsys):
+    out, png = tmp_path / "sweep.json", tmp_path / "sweep.png"
+    rc = main(["sweep", "example1", "--param", "noise.multipath_db", "--values", "12,24",
+               "--estimators", "mma", "--runs", "1", "--epochs", "6", "--workers", "1",
+               "--json", str(out), "--plot", str(png)])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert data["values"] == [12, 24]
+    assert len(data["target_rmse_m"]["mma"]) == 2
+    assert png.exists()
+
+
+def test_cli_reports_a_bad_override(capsys):
+    rc = main(["simulate", "example1", "--set", "noise.distribution=cauchy", "--runs", "1"])
+    assert rc == 2
+    assert "noise.distribution" in capsys.readouterr().err
