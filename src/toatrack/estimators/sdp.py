@@ -1,0 +1,513 @@
+"""Min-max SDP trackers of Sections 4-5: MMA (20)/(22), joint MMA (24), WMMA (27)-(28).
+
+Variants (`SdpTracker(setup, variant=...)`):
+
+* ``mma``: eq. (20) for the target and eq. (22) for every mobile sensor, each on its own
+  (the mobile's TOA of the target, phi, is not used); unit weights.
+* ``mma-joint``: eq. (24), one problem over the target and all M mobile sensors, with one phi
+  row per mobile and a single eps bounding every row; unit weights.
+* ``wmma``: the weighted joint problem (27) with the weights (28), iterated
+  (`settings.iterations` solves: unit weights first, then (28) at the previous iterate).
+* ``wmma-separate``: the weights (28), iterated, on the separate problems (20) and (22).
+
+Formulation (all choices explicit):
+
+* Distance domain. Each emitter's TOAs get a reference time subtracted first (the smallest
+  TOA of that emitter's samples; the target's reference also serves its phi rows since they
+  share t_0), then r = c (toa - ref). So the solver sees metres even at epoch 1e5 with
+  c = 3e8 m/s; t_0 becomes c (t_emit - ref), a nuisance that is never output.
+* Coordinates are centred on the centroid o of this epoch's anchors and divided by their RMS
+  radius s: rows are O(1) for any field size or offset. The min-max argmin and the relaxation
+  (16)+(19) are invariant under this change; the "paper" phi bound (23) is not translation
+  invariant (it relaxes |y + z|^2 >= 0, an origin-dependent fact), so fixing the origin to the
+  anchor centroid is what makes the estimate move with the scene.
+* Residual rows (14): Lambda_i = t_s - 2 r_i t_0 + r_i^2 - (y_s - 2 x_i^T y + |x_i|^2), written
+  A @ v + b with v = [y, y_s, t_0, t_s] and A, b cvxpy Parameters filled in numpy (weights
+  folded in), so every problem is DPP and compiled once per shape.
+* LMIs (16) are written as the equivalent second-order cones |y|^2 <= y_s, t_0^2 <= t_s
+  (Schur complement of [[I, y], [y^T, y_s]] >= 0; cheaper in Clarabel than PSD cones).
+* Box (17)/(21) around the prediction, as the RLT rows (19) with a, b (resp. d, e, the typos
+  of (22)/(24) corrected), plus the plain linear box a <= y <= b (`linear_box`, default on:
+  the RLT rows only bound the *sum* over axes of (y_l - a_l)(b_l - y_l)). A disabled box
+  (first epoch, half-width 0) sets its rows to "1 >= 0" instead of recompiling ("0 >= 0"
+  rows would break strict feasibility, which interior-point methods dislike).
+* Trust bounds y_s <= rho^2, t_s <= rho^2 (scaled units, rho = `trust_radius` network radii):
+  without an active box the relaxation leaves y_s and t_s free to grow together (only their
+  difference enters (14)), i.e. an unbounded optimal face; the bounds make it compact and are
+  inactive for emitters within rho network radii of the anchor centroid.
+* Joint relaxation "paper": q_k stands for y^T z_k with |q_k| <= (y_s + z_s,k)/2 (23);
+  "psd": one PSD block [[I, y, z_1..], [y^T, y_s, q..], [z^T, q, z_s]] >= 0 (tighter, and
+  translation invariant).
+* Missing receivers: problems are compiled for a capacity of anchor rows per emitter; absent
+  rows are zero rows of A, b (constraint |0| <= eps). Capacity grows (one recompile) only if
+  more anchors report than ever before.
+* One eps for all rows (24) leaves the block that does not attain eps free inside its
+  eps-sublevel set (the solver returns some interior point of that face, so the estimate
+  is not unique and not exactly rotation-equivariant). `tiebreak` > 0 (default 0 = the
+  paper) adds per-block eps_e <= eps and minimises eps + tiebreak * sum(eps_e), which picks
+  each block's own min-max point inside that set. It did not improve accuracy on Example 1.
+* A solve whose status is not "optimal" (or that raises) falls back to the prediction
+  (status "predicted", reason in `detail`); in the joint variants the emitters are then
+  re-solved separately first, so one bad block does not take the others down.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from ..model import (
+    STATUS_DEGRADED,
+    STATUS_OK,
+    STATUS_PREDICTED,
+    EpochData,
+    Estimate,
+)
+from .base import Estimator, TrackerSetup
+
+VARIANTS = ("mma", "mma-joint", "wmma", "wmma-separate")
+
+
+@dataclass
+class _Block:
+    """One emitter's rows for a solve, in scaled coordinates."""
+
+    X: np.ndarray  # (n, m) anchor positions
+    r: np.ndarray  # (n,) ranges c (toa - ref)
+    w: np.ndarray  # (n,) row weights
+    box: tuple[np.ndarray, float] | None  # (centre, half-width) or None
+    active: bool  # False: rows masked, output ignored
+
+
+class _Program:
+    """One compiled problem: `n_emit` emitter blocks of `cap` anchor rows each, plus (joint)
+    one phi row per mobile; a single eps bounds every row (eq. 20, 22 or 24/27)."""
+
+    def __init__(self, dim: int, n_emit: int, cap: int, joint: bool, relaxation: str,
+                 linear_box: bool, trust: float, tiebreak: float = 0.0):
+        m, k = dim, dim + 3
+        self.dim, self.n_emit, self.cap, self.joint = dim, n_emit, cap, joint
+        self.n_box = 3 + (2 * m if linear_box else 0)
+        self.linear_box = linear_box
+        n_mob = n_emit - 1 if joint else 0
+        self.n_mob = n_mob
+        rho2 = trust * trust
+        eps = cp.Variable(nonneg=True, name="eps")
+        cons = []
+        self.A = [cp.Parameter((cap, k), name=f"A{e}") for e in range(n_emit)]
+        self.b = [cp.Parameter(cap, name=f"b{e}") for e in range(n_emit)]
+        self.B = [cp.Parameter((self.n_box, m + 1), name=f"B{e}") for e in range(n_emit)]
+        self.bb = [cp.Parameter(self.n_box, name=f"bb{e}") for e in range(n_emit)]
+        if relaxation == "psd" and n_mob > 0:
+            n = m + 1 + n_mob
+            G = cp.Variable((n, n), PSD=True, name="G")
+            T = cp.Variable((n_emit, 2), name="T")
+            cons.append(G[:m, :m] == np.eye(m))
+            blocks = [cp.hstack([G[:m, m + e], G[m + e:m + e + 1, m + e], T[e, :]])
+                      for e in range(n_emit)]
+            ps = cp.diag(G)[m:]
+            cons += [ps <= rho2]
+            psz, q = ps[1:], G[m, m + 1:]
+            self.G, self.T, self.V = G, T, None
+            for e in range(n_emit):
+                cons.append(cp.SOC(T[e, 1] + 1, cp.hstack([2 * T[e, 0], T[e, 1] - 1])))
+            cons.append(T[:, 1] <= rho2)
+        else:
+            V = cp.Variable((n_emit, k), name="V")
+            blocks = [V[e] for e in range(n_emit)]
+            for e in range(n_emit):
+                cons.append(cp.SOC(V[e, m] + 1, cp.hstack([2 * V[e, :m], V[e, m] - 1])))
+                cons.append(cp.SOC(V[e, m + 2] + 1,
+                                   cp.hstack([2 * V[e, m + 1], V[e, m + 2] - 1])))
+            cons += [V[:, m] <= rho2, V[:, m + 2] <= rho2]
+            self.V, self.G, self.T = V, None, None
+            if n_mob > 0:
+                q = cp.Variable(n_mob, name="q")
+                psz = V[1:, m]
+                half = (V[0, m] + psz) / 2  # eq. (23)
+                cons += [q <= half, q >= -half]
+        self.blocks = blocks
+        objective = eps
+        if tiebreak > 0 and n_emit > 1:
+            # per-block bounds eps_e <= eps, nudged down: picks each block's own min-max
+            # point inside the shared-eps optimal set (else the non-binding block is free).
+            eps_e = cp.Variable(n_emit, nonneg=True, name="eps_e")
+            cons.append(eps_e <= eps)
+            objective = eps + tiebreak * cp.sum(eps_e)
+        else:
+            eps_e = [eps] * n_emit
+        for e in range(n_emit):
+            res = self.A[e] @ blocks[e] + self.b[e]
+            cons += [res <= eps_e[e], res >= -eps_e[e]]
+            cons.append(self.B[e] @ blocks[e][:m + 1] + self.bb[e] >= 0)
+        if n_mob > 0:
+            self.Py = cp.Parameter((n_mob, k), name="Py")
+            self.wz = cp.Parameter(n_mob, name="wz")
+            self.wq = cp.Parameter(n_mob, name="wq")
+            self.bphi = cp.Parameter(n_mob, name="bphi")
+            phi = (self.Py @ blocks[0] + cp.multiply(self.wz, psz) + cp.multiply(self.wq, q)
+                   + self.bphi)
+            cons += [phi <= eps, phi >= -eps]
+        self.problem = cp.Problem(cp.Minimize(objective), cons)
+        self._Abuf = np.zeros((cap, k))
+
+    def fill(self, blocks: list[_Block], phi: np.ndarray | None, phi_w: np.ndarray | None):
+        """Set every Parameter from numpy (no recompilation). phi, phi_w: (n_mob,) scaled
+        ranges and weights of the phi rows (weight 0 masks a row)."""
+        m, cap = self.dim, self.cap
+        for e, blk in enumerate(blocks):
+            A = np.zeros((cap, m + 3))
+            b = np.zeros(cap)
+            if blk.active:
+                n = len(blk.r)
+                w = blk.w
+                A[:n, :m] = 2.0 * w[:, None] * blk.X
+                A[:n, m] = -w
+                A[:n, m + 1] = -2.0 * w * blk.r
+                A[:n, m + 2] = w
+                b[:n] = w * (blk.r ** 2 - np.einsum("ij,ij->i", blk.X, blk.X))
+            self.A[e].value = A
+            self.b[e].value = b
+            B, bb = self._box_rows(blk.box)
+            self.B[e].value = B
+            self.bb[e].value = bb
+        if self.n_mob > 0:
+            w = phi_w
+            Py = np.zeros((self.n_mob, m + 3))
+            Py[:, m] = -w
+            Py[:, m + 1] = -2.0 * w * phi
+            Py[:, m + 2] = w
+            self.Py.value = Py
+            self.wz.value = -w
+            self.wq.value = 2.0 * w
+            self.bphi.value = w * phi ** 2
+
+    def _box_rows(self, box):
+        """RLT rows (19) on [y, y_s] (+ linear box rows); disabled rows read 1 >= 0."""
+        m = self.dim
+        B = np.zeros((self.n_box, m + 1))
+        bb = np.ones(self.n_box)
+        if box is None:
+            return B, bb
+        c, h = box
+        a, bt = c - h, c + h
+        B[0, :m], B[0, m], bb[0] = -2.0 * a, 1.0, a @ a
+        B[1, :m], B[1, m], bb[1] = -2.0 * bt, 1.0, bt @ bt
+        B[2, :m], B[2, m], bb[2] = a + bt, -1.0, -(a @ bt)
+        if self.linear_box:
+            eye = np.eye(m)
+            B[3:3 + m, :m], bb[3:3 + m] = eye, -a
+            B[3 + m:, :m], bb[3 + m:] = -eye, bt
+        return B, bb
+
+    def positions(self) -> list[np.ndarray]:
+        m = self.dim
+        if self.V is not None:
+            return [self.V.value[e, :m].copy() for e in range(self.n_emit)]
+        return [self.G.value[:m, m + e].copy() for e in range(self.n_emit)]
+
+    def solve(self) -> tuple[bool, str, float]:
+        """(ok, status, seconds inside Clarabel)."""
+        try:
+            self.problem.solve(solver=cp.CLARABEL)
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            return False, f"solver error: {type(exc).__name__}: {exc}", 0.0
+        st = self.problem.solver_stats
+        t = float(st.solve_time or 0.0) if st is not None else 0.0
+        status = self.problem.status
+        if status != cp.OPTIMAL:
+            return False, f"solver status {status}", t
+        pos = self.positions()
+        if not all(np.all(np.isfinite(p)) for p in pos):
+            return False, "solver returned non-finite values", t
+        return True, status, t
+
+
+class SdpTracker(Estimator):
+    """Min-max SDP tracker; see the module docstring for the variants and choices.
+
+    linear_box: add a <= y <= b to the RLT rows (19) (default True).
+    trust_radius: y_s, t_s <= rho^2 in network radii (keeps the optimum bounded).
+    capacity: initial anchor rows compiled per emitter (default: first epoch's count).
+    tiebreak: joint variants only, see the module docstring (0 = eq. 24 as printed).
+    """
+
+    def __init__(self, setup: TrackerSetup, variant: str = "wmma", *, linear_box: bool = True,
+                 trust_radius: float = 10.0, capacity: int | None = None,
+                 tiebreak: float = 0.0):
+        super().__init__(setup)
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown SDP variant {variant!r}; choose from {', '.join(VARIANTS)}")
+        rel = setup.settings.joint_relaxation
+        if rel not in ("paper", "psd"):
+            raise ValueError(f"joint_relaxation must be 'paper' or 'psd', got {rel!r}")
+        self.name = variant
+        self.variant = variant
+        self.joint = variant in ("mma-joint", "wmma")
+        self.weighted = variant in ("wmma", "wmma-separate")
+        self.linear_box = linear_box
+        self.trust_radius = float(trust_radius)
+        self.tiebreak = float(tiebreak)
+        self._capacity = int(capacity) if capacity else 0
+        self._cache: dict[tuple, _Program] = {}
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget the track (compiled problems are kept: they hold no state)."""
+        self._y: np.ndarray | None = None
+        self._v = np.zeros(self.setup.dimension)
+        self._z = {k: np.asarray(self.setup.mobile_starts[k], float).copy()
+                   for k in self.setup.mobile_ids}
+        self._last_time: float | None = None
+
+    @property
+    def n_compiled(self) -> int:
+        """Number of compiled problems (tests: dropping receivers must not add any)."""
+        return len(self._cache)
+
+    def _program(self, n_emit: int, joint: bool) -> _Program:
+        rel = self.setup.settings.joint_relaxation if joint else "paper"
+        key = (joint, rel, n_emit, self._capacity, self.setup.dimension, self.linear_box)
+        prog = self._cache.get(key)
+        if prog is None:
+            prog = _Program(self.setup.dimension, n_emit, self._capacity, joint, rel,
+                            self.linear_box, self.trust_radius, self.tiebreak if joint else 0.0)
+            self._cache[key] = prog
+        return prog
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, data: EpochData, controls: dict[str, np.ndarray],
+             expected: Iterable[str] | None = None) -> Estimate:
+        t_start = time.perf_counter()
+        st = self.setup
+        m = st.dimension
+        c = st.signal_speed
+        tgt = st.target
+        mids = list(st.mobile_ids)
+        emitters = [tgt] + mids
+        notes: list[str] = []
+
+        dT = st.epoch_interval
+        if self._last_time is not None and data.time > self._last_time:
+            dT = data.time - self._last_time
+
+        # predictions (17)/(21)
+        y_pred = None if self._y is None else self._y + dT * self._v
+        z_pred = {}
+        for k in mids:
+            u = np.asarray(controls.get(k, np.zeros(m)), float) if controls else np.zeros(m)
+            z_pred[k] = self._z[k] + dT * u
+
+        # gather samples; reject non-finite ones
+        pos: dict[str, list] = {e: [] for e in emitters}
+        toa: dict[str, list] = {e: [] for e in emitters}
+        phi_toa: dict[str, float] = {}
+        bad = 0
+        for s in data.samples:
+            if s.emitter not in pos:
+                continue
+            if s.receiver_position is None:
+                if s.emitter == tgt and s.receiver in z_pred:
+                    if math.isfinite(s.toa):
+                        phi_toa[s.receiver] = float(s.toa)
+                    else:
+                        bad += 1
+                continue
+            p = np.asarray(s.receiver_position, float)
+            if not math.isfinite(s.toa) or p.shape != (m,) or not np.all(np.isfinite(p)):
+                bad += 1
+                continue
+            pos[s.emitter].append(p)
+            toa[s.emitter].append(float(s.toa))
+        if bad:
+            notes.append(f"{bad} non-finite/malformed sample(s) rejected")
+        counts = {e: len(toa[e]) for e in emitters}
+        need = st.settings.min_anchors
+        usable = {e: counts[e] >= need for e in emitters}
+        for e in emitters:
+            if not usable[e]:
+                notes.append(f"{e}: {counts[e]} anchor sample(s) < min_anchors={need}, predicted")
+
+        # scaling: centroid / RMS radius of the anchors present
+        all_pos = [p for e in emitters for p in pos[e]]
+        if all_pos:
+            P = np.unique(np.array(all_pos), axis=0)
+            o = P.mean(axis=0)
+            s_len = float(np.sqrt(np.mean(np.sum((P - o) ** 2, axis=1))))
+            if not s_len > 1e-9:
+                s_len = 1.0
+        else:
+            o, s_len = np.zeros(m), 1.0
+
+        needed_cap = max(counts.values())
+        if needed_cap > self._capacity:
+            self._capacity = needed_cap
+
+        sc_w_floor = st.settings.weight_floor / s_len
+        ref = {}
+        for e in emitters:
+            vals = toa[e] + ([phi_toa[k] for k in phi_toa] if e == tgt else [])
+            ref[e] = min(vals) if vals else 0.0
+        blocks: dict[str, _Block] = {}
+        for e in emitters:
+            X = (np.array(pos[e]).reshape(-1, m) - o) / s_len
+            r = c * (np.array(toa[e]) - ref[e]) / s_len
+            if e == tgt:
+                h = st.settings.box_halfwidth
+                box = None if (y_pred is None or h <= 0) else ((y_pred - o) / s_len, h / s_len)
+            else:
+                h = st.settings.mobile_box_halfwidth
+                box = None if h <= 0 else ((z_pred[e] - o) / s_len, h / s_len)
+            blocks[e] = _Block(X=X, r=r, w=np.ones(len(r)), box=box, active=usable[e])
+        phi_r = np.array([c * (phi_toa[k] - ref[tgt]) / s_len if k in phi_toa else 0.0
+                          for k in mids])
+        phi_ok = np.array([k in phi_toa and usable[k] and usable[tgt] for k in mids], bool)
+
+        iters = st.settings.iterations if self.weighted else 1
+        est: dict[str, np.ndarray] = {}  # scaled estimates of solved emitters
+        solver_s = 0.0
+        n_solves = 0
+        failed: dict[str, str] = {}
+        n_phi_used = 0
+        fallback = False
+
+        if self.joint and any(usable.values()):
+            prog = self._program(len(emitters), joint=True)
+            cur = None
+            for it in range(iters):
+                phi_w = phi_ok.astype(float)
+                if it > 0:
+                    phi_w = self._reweight(blocks, emitters, cur, sc_w_floor, phi_ok)
+                prog.fill([blocks[e] for e in emitters], phi_r, phi_w)
+                ok, status, t = prog.solve()
+                solver_s += t
+                n_solves += 1
+                if not ok:
+                    notes.append(f"joint solve {it + 1}: {status}; emitters re-solved separately")
+                    cur = None
+                    fallback = True
+                    break
+                cur = dict(zip(emitters, prog.positions(), strict=True))
+            if cur is not None:
+                est = {e: cur[e] for e in emitters if usable[e]}
+                n_phi_used = int(phi_ok.sum())
+            else:
+                for e in emitters:
+                    blocks[e].w = np.ones(len(blocks[e].r))
+                sep, t, n, failed = self._solve_separate(blocks, emitters, usable, iters,
+                                                         sc_w_floor)
+                est, solver_s, n_solves = sep, solver_s + t, n_solves + n
+        elif not self.joint:
+            est, solver_s, n_solves, failed = self._solve_separate(blocks, emitters, usable,
+                                                                   iters, sc_w_floor)
+        for e, why in failed.items():
+            notes.append(f"{e}: {why}, predicted")
+
+        # outputs (physical units) and state update
+        mob_out: dict[str, np.ndarray] = {}
+        mobile_predicted = False
+        for k in mids:
+            if k in est:
+                mob_out[k] = o + s_len * est[k]
+            else:
+                mob_out[k] = z_pred[k].copy()
+                mobile_predicted = True
+            self._z[k] = mob_out[k].copy()
+
+        target_predicted = tgt not in est
+        if not target_predicted:
+            y = o + s_len * est[tgt]
+        elif y_pred is not None:
+            y = y_pred.copy()
+        else:
+            y = o.copy()
+            notes.append("target: no prior yet, reporting the anchor centroid")
+        sm = st.settings.velocity_smoothing
+        if self._y is not None:
+            self._v = sm * (y - self._y) / dT + (1.0 - sm) * self._v
+        if not (target_predicted and self._y is None):
+            self._y = y.copy()
+        self._last_time = data.time
+
+        missing: list[str] = []
+        if expected is not None:
+            missing = sorted(set(expected) - data.receivers())
+            if missing:
+                notes.append(f"missing receivers: {', '.join(missing)}")
+        if target_predicted:
+            status = STATUS_PREDICTED
+        elif missing or mobile_predicted or failed or bad or fallback:
+            status = STATUS_DEGRADED
+        else:
+            status = STATUS_OK
+        n_toa = sum(counts[e] for e in emitters if e in est) + n_phi_used
+        return Estimate(epoch=data.epoch, position=y, velocity=self._v.copy(), mobiles=mob_out,
+                        estimator=self.name, status=status, iterations=n_solves, n_toa=n_toa,
+                        missing=missing, solve_s=time.perf_counter() - t_start,
+                        solver_s=solver_s, target=tgt, detail="; ".join(notes))
+
+    # ------------------------------------------------------------------ helpers
+
+    def _reweight(self, blocks, emitters, cur, floor, phi_ok=None):
+        """Weights (28) at the previous iterate `cur`, distances clamped below at the floor,
+        then scaled so the largest weight is 1 (the min-max argmin is scale-free; the
+        conditioning is not). Joint (phi_ok given): one scale for all rows, phi rows
+        included, and the phi weights are returned; separate: one block at a time."""
+        raw = {}
+        for e in emitters:
+            blk = blocks[e]
+            if blk.active and len(blk.r):
+                d = np.linalg.norm(blk.X - cur[e], axis=1)
+                raw[e] = 1.0 / np.maximum(d, floor) ** 2
+            else:
+                raw[e] = np.zeros(len(blk.r))
+        phi_w = None
+        if phi_ok is not None:
+            y = cur[emitters[0]]
+            phi_w = np.array([1.0 / max(float(np.linalg.norm(y - cur[k])), floor) ** 2
+                              if ok else 0.0 for k, ok in zip(emitters[1:], phi_ok,
+                                                              strict=True)])
+        wmax = max([float(v.max()) for v in raw.values() if len(v)]
+                   + ([float(phi_w.max())] if phi_w is not None and len(phi_w) else []),
+                   default=1.0)
+        wmax = wmax if wmax > 0 else 1.0
+        for e in emitters:
+            blocks[e].w = raw[e] / wmax
+        return None if phi_w is None else phi_w / wmax
+
+    def _solve_separate(self, blocks, emitters, usable, iters, floor):
+        """(20)/(22) for each emitter on its own (one compiled E=1 problem reused)."""
+        est, failed = {}, {}
+        solver_s, n = 0.0, 0
+        prog = None
+        for e in emitters:
+            if not usable[e]:
+                continue
+            if prog is None:
+                prog = self._program(1, joint=False)
+            blk = blocks[e]
+            blk.w = np.ones(len(blk.r))
+            cur = None
+            for it in range(iters):
+                if it > 0:
+                    self._reweight({e: blk}, [e], {e: cur}, floor)
+                prog.fill([blk], None, None)
+                ok, status, t = prog.solve()
+                solver_s += t
+                n += 1
+                if not ok:
+                    failed[e] = f"solve {it + 1}: {status}"
+                    cur = None
+                    break
+                cur = prog.positions()[0]
+            if cur is not None:
+                est[e] = cur
+        return est, solver_s, n, failed
