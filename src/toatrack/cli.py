@@ -133,13 +133,16 @@ def _fmt(x, digits=3):
 
 
 def print_table(summaries: dict, pcrb_m: float | None, runs: int, seed: int) -> None:
-    head = ("estimator", "target RMSE m", "mobile RMSE m", "capture ep", "capture %",
+    keep = any("range_rms_error_m" in b for b in summaries.values())
+    head = ("estimator", "target RMSE m", "mobile RMSE m",
+            *(("range err m",) if keep else ("capture ep", "capture %")),
             "final range m", "solve p50 ms", "solve p95 ms")
     rows = []
     for name, b in summaries.items():
         rate = b.get("capture_rate")
-        rows.append((name, _fmt(b["target_rmse_m"]), _fmt(b["mobile_rmse_m"]),
-                     _fmt(b["capture_epoch"]), "-" if rate is None else f"{100 * rate:.0f}",
+        mode_cells = ((_fmt(b.get("range_rms_error_m")),) if keep else
+                      (_fmt(b["capture_epoch"]), "-" if rate is None else f"{100 * rate:.0f}"))
+        rows.append((name, _fmt(b["target_rmse_m"]), _fmt(b["mobile_rmse_m"]), *mode_cells,
                      _fmt(b["final_range_m"], 2), _fmt(b["solve_ms_p50"], 2),
                      _fmt(b["solve_ms_p95"], 2)))
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
@@ -169,7 +172,9 @@ def run_study(sc, estimators, runs, seed, workers, desc):
     sc = resolve_kalman(sc, estimators)
     with _progress(runs * len(estimators), desc) as bar:
         traces = monte_carlo(sc, estimators, runs, seed, workers=workers, progress=bar.update)
-    summaries = {n: summarize(traces[n], sc.navigation.capture_radius) for n in estimators}
+    nav = sc.navigation
+    keep = nav.distance if nav.mode == "keep-distance" else None
+    summaries = {n: summarize(traces[n], nav.capture_radius, keep) for n in estimators}
     return sc, traces, summaries
 
 

@@ -195,8 +195,13 @@ def monte_carlo(sc: Scenario, estimators: Sequence[str], runs: int, seed: int,
     return out  # type: ignore[return-value]
 
 
-def summarize(traces: list[RunTrace], capture_radius: float) -> dict:
-    """design.md §6 metrics over runs and epochs, plus per-epoch RMSE curves."""
+def summarize(traces: list[RunTrace], capture_radius: float,
+              keep_distance: float | None = None) -> dict:
+    """design.md §6 metrics over runs and epochs, plus per-epoch RMSE curves.
+
+    keep_distance: in keep-distance mode, the range to hold; adds `range_rms_error_m`, the
+    RMS of (true range - distance) over the second half of every run and every mobile.
+    """
     target_sq = np.stack([t.target_sq_err for t in traces])  # (R, E)
     mobile_sq = np.stack([t.mobile_sq_err for t in traces])  # (R, E, M)
     captures, finals = [], []
@@ -214,6 +219,10 @@ def summarize(traces: list[RunTrace], capture_radius: float) -> dict:
     block = metrics.accuracy_block(target_sq, mobile_sq, capture,
                                    float(np.mean(finals)) if finals else None, solve)
     statuses = [s for t in traces for s in t.statuses]
+    if keep_distance is not None and mobile_sq.shape[2]:
+        half = np.concatenate([(t.ranges[len(t.ranges) // 2:] - keep_distance).ravel()
+                               for t in traces])
+        block["range_rms_error_m"] = float(np.sqrt(np.mean(half**2)))
     block.update({
         "runs": len(traces),
         "capture_rate": (sum(c is not None for c in captures) / len(captures)
