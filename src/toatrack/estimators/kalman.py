@@ -441,7 +441,10 @@ def target_fixes(sc, seed: int, range_scale: float = 1.0
     """Open-loop target data of one seed: true positions (epochs, m) and the TDOA fixes.
 
     Samples are drawn exactly as the simulator draws the target's anchor TOAs
-    (`MeasurementModel.from_scenario(sc, seed)`, emitter "target/0").
+    (`MeasurementModel.from_scenario(sc, seed)`, emitter "target/0"). With all anchors
+    present (N >= m + 2) the fixes are identical to the tracker's; only the fallback start
+    of Gauss-Newton when the closed form is unavailable differs (previous fix here, the
+    filter's prediction in the tracker).
     """
     from ..measurement import MeasurementModel
     from ..trajectories import Trajectory
