@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -214,7 +215,9 @@ class _Program:
     def solve(self) -> tuple[bool, str, float]:
         """(ok, status, seconds inside Clarabel)."""
         try:
-            self.problem.solve(solver=cp.CLARABEL)
+            with warnings.catch_warnings():  # "may be inaccurate": handled via the status
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=cp.CLARABEL)
         except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
             return False, f"solver error: {type(exc).__name__}: {exc}", 0.0
         st = self.problem.solver_stats
