@@ -111,17 +111,30 @@ def _progress(total: int, desc: str):
     return tqdm(total=total, desc=desc, unit="run", file=sys.stderr, dynamic_ncols=True)
 
 
-def _pcrb(sc):
+def _pcrb(sc, traces=None):
     """(per-epoch bound, scalar) or (None, None) where the bound does not exist."""
-    from .pcrb import pcrb_rmse
+    from .simulator import pcrb_curve
 
-    curve = pcrb_rmse(sc)
+    curve = pcrb_curve(sc, traces)
     if curve is None:
         return None, None
-    curve = np.asarray(curve, dtype=float)
-    if not np.all(np.isfinite(curve)):
-        return None, None
     return curve, float(np.sqrt(np.mean(curve**2)))
+
+
+def _add_pcrb(sc, traces, summaries, runs, seed):
+    """Each block gets the bound for the measurements its estimator uses."""
+    from .simulator import USES_PHI
+
+    curve, pcrb_m = _pcrb(sc)
+    for name, block in summaries.items():
+        if name in USES_PHI and sc.mobiles and pcrb_m is not None:
+            c, m = _pcrb(sc, traces[name])
+            block.update({"pcrb_rmse_m": m, "pcrb_measurements": "anchors+phi",
+                          "pcrb_by_epoch_m": None if c is None else c.tolist()})
+        else:
+            block.update({"pcrb_rmse_m": pcrb_m, "pcrb_measurements": "anchors"})
+        block.update({"runs": runs, "seed": seed})
+    return curve, pcrb_m
 
 
 def _fmt(x, digits=3):
@@ -151,8 +164,10 @@ def print_table(summaries: dict, pcrb_m: float | None, runs: int, seed: int) -> 
     print("  ".join("-" * w for w in widths))
     for r in rows:
         print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)))
-    print(f"PCRB (target, exact likelihood): {_fmt(pcrb_m)} m   "
-          f"runs: {runs}, seeds {seed}..{seed + runs - 1}")
+    print(f"PCRB (target, exact likelihood, anchors only): {_fmt(pcrb_m)} m"
+          + "".join(f"; with phi ({n}): {_fmt(b['pcrb_rmse_m'])} m" for n, b in summaries.items()
+                    if b.get("pcrb_measurements") == "anchors+phi")
+          + f"   runs: {runs}, seeds {seed}..{seed + runs - 1}")
 
 
 # --------------------------------------------------------------------------- commands
@@ -185,9 +200,7 @@ def cmd_simulate(args) -> int:
     t0 = time.perf_counter()
     sc, traces, summaries = run_study(sc, estimators, args.runs, seed, args.workers,
                                       f"simulate {sc.name}")
-    curve, pcrb_m = _pcrb(sc)
-    for b in summaries.values():
-        b.update({"pcrb_rmse_m": pcrb_m, "runs": args.runs, "seed": seed})
+    curve, pcrb_m = _add_pcrb(sc, traces, summaries, args.runs, seed)
     print_table(summaries, pcrb_m, args.runs, seed)
     print(f"wall time {time.perf_counter() - t0:.1f} s")
     result = {
@@ -241,14 +254,14 @@ def cmd_sweep(args) -> int:
             sc = base.with_overrides([f"{args.param}={v}"])
         except ScenarioError as exc:
             raise ScenarioError(f"--param {args.param}", str(exc)) from exc
-        sc, _, summaries = run_study(sc, estimators, args.runs, seed, args.workers,
-                                     f"{args.param}={v}")
-        _, pcrb_m = _pcrb(sc)
+        sc, traces, summaries = run_study(sc, estimators, args.runs, seed, args.workers,
+                                          f"{args.param}={v}")
+        _, pcrb_m = _add_pcrb(sc, traces, summaries, args.runs, seed)
         pcrbs.append(pcrb_m)
         for n in estimators:
             results[n].append(summaries[n]["target_rmse_m"])
-            summaries[n].update({"pcrb_rmse_m": pcrb_m, "runs": args.runs, "seed": seed})
-            for key in ("target_rmse_by_epoch_m", "mobile_rmse_by_epoch_m", "range_by_epoch_m"):
+            for key in ("target_rmse_by_epoch_m", "mobile_rmse_by_epoch_m", "range_by_epoch_m",
+                        "pcrb_by_epoch_m"):
                 summaries[n].pop(key, None)
         blocks.append({"value": v, "pcrb_rmse_m": pcrb_m, "estimators": summaries})
     head = [args.param, *estimators, "PCRB"]

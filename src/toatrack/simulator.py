@@ -236,3 +236,29 @@ def summarize(traces: list[RunTrace], capture_radius: float,
                              .tolist() if mobile_sq.shape[2] else []),
     })
     return block
+
+
+USES_PHI = ("mma-joint", "wmma")  # estimators that use the mobiles' TOAs of the target
+
+
+def pcrb_curve(sc: Scenario, traces: list[RunTrace] | None = None) -> np.ndarray | None:
+    """Per-epoch PCRB of the target position (pcrb.py), NaN-free or None.
+
+    Without traces: the anchors' TOAs only. With traces (of an estimator that uses phi):
+    each run's true mobile paths are added as known receivers, and the per-run bounds
+    are RMS-averaged over the runs. Taking the mobiles as known makes it optimistic, so
+    still a lower bound for an estimator that must estimate them too.
+    """
+    from .pcrb import pcrb_rmse
+
+    if traces is None or not traces[0].truth_mobiles:
+        curve = np.asarray(pcrb_rmse(sc), dtype=float)
+    else:
+        sq = []
+        for t in traces:
+            paths = np.stack([t.truth_mobiles[k] for k in sc.mobile_ids])
+            sq.append(np.asarray(pcrb_rmse(sc, mobile_paths=paths), dtype=float) ** 2)
+        curve = np.sqrt(np.mean(sq, axis=0))
+    if not np.all(np.isfinite(curve)):
+        return None
+    return curve
