@@ -1,0 +1,365 @@
+"""`toatrack launch`: the local process runner for the distributed system.
+
+Starts the processes of `services.topology.plan` stage by stage (each stage once the
+previous one's liveliness tokens are up), shows a live progress line, waits for the
+target's last epoch and the last estimate, then stops everything: SIGTERM, SIGKILL after a
+grace period, the recorder last so its summary and .rrd are complete. Children run in
+their own process group with PR_SET_PDEATHSIG and watch their parent pid, so a killed
+runner leaves no orphan and no bound port.
+
+    toatrack launch example1 --epochs 40 --speed 10 --port 17447 --out runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import zenoh
+
+from . import messages, transport
+from .scenario import load_scenario
+from .services import topology
+
+STOP_ORDER = ("target", "anchor", "mobile", "navigator", "fusion", "recorder", "router")
+
+
+def default_run_id() -> str:
+    return time.strftime("run-%Y%m%d-%H%M%S")
+
+
+@dataclass
+class Child:
+    spec: topology.ProcessSpec
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    pump: threading.Thread | None = None
+    restarts: int = 0
+    history: list[int] = field(default_factory=list)  # pids it ran as
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+
+class Runner:
+    """Starts, watches and stops one run's processes (also used by the integration tests)."""
+
+    def __init__(self, scenario: str = "example1", *, run_id: str | None = None,
+                 out: Path | str = "runs", port: int = 7447, speed: float = 5.0,
+                 epochs: int | None = None, estimator: str = "wmma",
+                 deadline_ms: float | None = None, overrides: list[str] | None = None,
+                 anchor_args: list[str] | None = None, log: TextIO | None = None,
+                 log_level: str = "INFO", grace_s: float = 5.0):
+        self.scenario_arg = scenario
+        self.sc = load_scenario(scenario, overrides or [])
+        self.run_id = run_id or default_run_id()
+        if not messages.valid_run_id(self.run_id):
+            raise ValueError(f"run id must be letters, digits and '-': {self.run_id!r}")
+        self.out = Path(out)
+        self.run_dir = self.out / self.run_id
+        self.port = int(port)
+        self.router = f"tcp/127.0.0.1:{self.port}"
+        self.speed = float(speed)
+        self.epochs = self.sc.epochs if epochs is None else int(epochs)
+        self.grace = float(grace_s)
+        self.log_level = log_level
+        self.keys = messages.Keys(self.run_id)
+        fusion_args = ["--estimator", estimator]
+        if deadline_ms is not None:
+            fusion_args += ["--deadline-ms", str(deadline_ms)]
+        specs = topology.plan(self.sc, fusion_args=fusion_args,
+                              anchor_args=anchor_args or [],
+                              target_args=["--epochs", str(self.epochs)],
+                              recorder_args=["--out", str(self.out.resolve()),
+                                             "--epochs", str(self.epochs)])
+        self.children = {p.name: Child(p, topology.service_argv(
+            p, scenario=scenario, run_id=self.run_id, speed=repr(self.speed),
+            router=self.router, overrides=overrides or [])) for p in specs}
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._log_file = open(self.run_dir / "launch.log", "a", buffering=1)  # noqa: SIM115
+        self._log = log if log is not None else sys.stderr
+        self._log_lock = threading.Lock()
+        self.session: zenoh.Session | None = None
+        self.stop = threading.Event()
+        self.estimates: dict[int, messages.EstimateMsg] = {}  # as published by fusion
+        self.fusion_status: dict = {}
+        self._sub = None
+
+    # -- output
+    def say(self, name: str, line: str) -> None:
+        text = f"[{name}] {line.rstrip()}"
+        with self._log_lock:
+            self._log_file.write(text + "\n")
+            if self._log is not None:
+                self._log.write(text + "\n")
+                self._log.flush()
+
+    def _pump(self, child: Child, proc: subprocess.Popen) -> None:
+        for raw in iter(proc.stdout.readline, b""):
+            self.say(child.name, raw.decode(errors="replace"))
+        proc.stdout.close()
+
+    # -- processes
+    def command(self, name: str) -> list[str]:
+        c = self.children[name]
+        return [*topology.module_command(c.spec, sys.executable), *c.argv]
+
+    def start_child(self, name: str, extra: list[str] | None = None) -> subprocess.Popen:
+        c = self.children[name]
+        env = dict(os.environ, TOATRACK_LOG=self.log_level, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(self.command(name) + list(extra or []), stdin=subprocess.DEVNULL,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True,
+                                preexec_fn=transport.set_pdeathsig)
+        c.proc = proc
+        c.history.append(proc.pid)
+        c.pump = threading.Thread(target=self._pump, args=(c, proc), daemon=True)
+        c.pump.start()
+        return proc
+
+    def restart(self, name: str, extra: list[str] | None = None) -> subprocess.Popen:
+        c = self.children[name]
+        if c.proc is not None and c.proc.poll() is None:
+            self._terminate([c])
+        c.restarts += 1
+        return self.start_child(name, extra)
+
+    def pids(self) -> list[int]:
+        return [pid for c in self.children.values() for pid in c.history]
+
+    def alive(self, name: str) -> bool:
+        p = self.children[name].proc
+        return p is not None and p.poll() is None
+
+    # -- zenoh side
+    def open_session(self) -> None:
+        self.session = zenoh.open(transport.zenoh_config("peer", [self.router],
+                                                         [transport.DEFAULT_LISTEN]))
+
+        def on_estimate(sample: zenoh.Sample) -> None:
+            try:
+                msg = messages.decode_sample(str(sample.key_expr), sample.payload.to_bytes(),
+                                             self.run_id, self.sc.dimension)
+            except messages.InvalidMessage:
+                return
+            self.estimates[msg.epoch] = msg
+
+        self._sub = self.session.declare_subscriber(self.keys.estimate_all(), on_estimate)
+
+    def tokens(self) -> set[str]:
+        """service/id of every liveliness token of the run."""
+        out = set()
+        try:
+            for rep in self.session.liveliness().get(self.keys.health_all(), timeout=0.5):
+                if rep.ok is not None:
+                    pk = messages.parse_key(str(rep.ok.key_expr))
+                    out.add(f"{pk.service}/{pk.ident}")
+        except Exception:
+            pass
+        return out
+
+    def wait_ready(self, names: list[str], timeout: float = 60.0) -> bool:
+        want = {self.children[n].spec.health for n in names}
+        deadline = time.time() + timeout
+        while not self.stop.is_set() and time.time() < deadline:
+            if want <= self.tokens():
+                return True
+            dead = [n for n in names if not self.alive(n)]
+            if dead:
+                self.say("launch", f"exited before ready: {', '.join(dead)}")
+                return False
+            self.stop.wait(0.05)
+        return False
+
+    def query_fusion(self) -> dict:
+        try:
+            for rep in self.session.get(self.keys.health("fusion", "0"), timeout=0.3):
+                if rep.ok is not None:
+                    self.fusion_status = messages.unpack(rep.ok.payload.to_bytes())
+        except Exception:
+            pass
+        return self.fusion_status
+
+    # -- the run
+    def start(self, ready_timeout: float = 60.0) -> bool:
+        self.say("launch", f"run {self.run_id}: {len(self.children)} processes, router "
+                           f"{self.router}, {self.epochs} epochs at {self.speed:g}x")
+        self.open_session()
+        for stage in sorted({c.spec.stage for c in self.children.values()}):
+            names = [n for n, c in self.children.items() if c.spec.stage == stage]
+            for n in names:
+                self.start_child(n)
+            if not self.wait_ready(names, ready_timeout):
+                self.say("launch", f"stage {stage} not ready: {', '.join(names)}")
+                return False
+        return True
+
+    def progress(self) -> str:
+        st = self.fusion_status
+        statuses = [e.status for e in list(self.estimates.values())]
+        return (f"epochs estimated {len(statuses)}/{self.epochs}  degraded "
+                f"{statuses.count('degraded')}  predicted {statuses.count('predicted')}  "
+                f"late samples {st.get('late', 0)}")
+
+    def wait_done(self, progress: TextIO | None = None, timeout: float | None = None) -> bool:
+        """Until the target has emitted every epoch and the last estimate is in."""
+        wall = self.epochs * self.sc.epoch_interval / self.speed
+        deadline = time.time() + (timeout if timeout is not None else wall * 2 + 30)
+        tty = progress is not None and progress.isatty()
+        next_print = 0.0
+        target_done_at = None
+        while not self.stop.is_set() and time.time() < deadline:
+            self.stop.wait(0.1)
+            if time.time() >= next_print:
+                self.query_fusion()
+                if progress is not None:
+                    line = self.progress()
+                    progress.write(("\r" + line + "   ") if tty else line + "\n")
+                    progress.flush()
+                next_print = time.time() + (0.5 if tty else 2.0)
+            if target_done_at is None and not self.alive("target"):
+                target_done_at = time.time()
+            if self.epochs - 1 in self.estimates:
+                break
+            if target_done_at is not None and time.time() > target_done_at + 2.0 + wall / 10:
+                break  # the last epochs will not come
+        if tty:
+            progress.write("\n")
+        ok = self.children["target"].proc.poll() == 0 or self.epochs - 1 in self.estimates
+        return ok and not self.stop.is_set()
+
+    def _terminate(self, children: list[Child], grace: float | None = None) -> None:
+        grace = self.grace if grace is None else grace
+        live = [c for c in children if c.proc is not None and c.proc.poll() is None]
+        for c in live:
+            _signal_group(c.proc.pid, signal.SIGTERM)
+        end = time.time() + grace
+        for c in live:
+            try:
+                c.proc.wait(timeout=max(0.0, end - time.time()))
+            except subprocess.TimeoutExpired:
+                self.say("launch", f"{c.name} ignored SIGTERM for {grace:g} s: SIGKILL")
+                _signal_group(c.proc.pid, signal.SIGKILL)
+                c.proc.wait()
+        for c in children:
+            # kill leftovers in the group (a child's own children), then reap
+            if c.proc is not None:
+                _signal_group(c.proc.pid, signal.SIGKILL)
+            if c.pump is not None:
+                c.pump.join(timeout=1.0)
+
+    def shutdown(self) -> None:
+        """Stop every process in STOP_ORDER (recorder after its producers, router last)."""
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception:
+                pass
+            self._sub = None
+        groups: dict[str, list[Child]] = {}
+        for c in self.children.values():
+            groups.setdefault(c.spec.service, []).append(c)
+        # producers first, together; then the recorder (drains, writes), then the router
+        producers = [c for s in STOP_ORDER[:5] for c in groups.get(s, [])]
+        self._terminate(producers)
+        self._terminate(groups.get("recorder", []), grace=max(self.grace, 15.0))
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+            self.session = None
+        self._terminate(groups.get("router", []))
+        self._log_file.close()
+
+    def summary(self) -> dict | None:
+        path = self.run_dir / "summary.json"
+        if not path.exists():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError:
+            return None
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        try:
+            os.kill(pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="toatrack launch", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", nargs="?", default="example1")
+    p.add_argument("--epochs", type=int, default=None, help="default: the scenario's")
+    p.add_argument("--run-id", default=None, help="default: run-<timestamp>")
+    p.add_argument("--out", type=Path, default=Path("runs"))
+    p.add_argument("--estimator", default="wmma")
+    p.add_argument("--speed", type=float, default=5.0, help="real-time factor (1 = real time)")
+    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
+    p.add_argument("--deadline-ms", type=float, default=None,
+                   help="fusion deadline after an epoch's first sample (default 40%% of an "
+                        "epoch's wall time)")
+    p.add_argument("--jitter", choices=("none", "lognormal", "exponential"), default=None,
+                   help="anchors' delay distribution (default lognormal)")
+    p.add_argument("--jitter-ms", type=float, default=None)
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="FIELD=VALUE", help="scenario override (repeatable)")
+    p.add_argument("--log-level", default="INFO", help="services' log level")
+    p.add_argument("--quiet", action="store_true", help="do not echo service logs")
+    p.add_argument("--grace", type=float, default=5.0, help="SIGTERM -> SIGKILL (s)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    anchor_args = []
+    if args.jitter:
+        anchor_args += ["--jitter", args.jitter]
+    if args.jitter_ms is not None:
+        anchor_args += ["--jitter-ms", str(args.jitter_ms)]
+    transport.setup_logging("WARNING")
+    runner = Runner(args.scenario, run_id=args.run_id, out=args.out, port=args.port,
+                    speed=args.speed, epochs=args.epochs, estimator=args.estimator,
+                    deadline_ms=args.deadline_ms, overrides=args.overrides,
+                    anchor_args=anchor_args, log=None if args.quiet else sys.stderr,
+                    log_level=args.log_level, grace_s=args.grace)
+
+    def on_signal(signum, _frame):
+        runner.say("launch", f"signal {signum}: stopping the run")
+        runner.stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    completed = False
+    try:
+        if runner.start():
+            completed = runner.wait_done(progress=sys.stderr)
+    finally:
+        runner.shutdown()
+    summary = runner.summary()
+    if summary is None:
+        print(f"toatrack launch: no summary in {runner.run_dir}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary, indent=2))
+    print(f"recording and summary in {runner.run_dir}", file=sys.stderr)
+    return 0 if completed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""Fusion: assembles each epoch's TOA samples and runs the estimator.
+
+`EpochAssembler` is the part with the timing decisions, kept free of Zenoh so it can be
+tested on its own: an epoch closes when every expected (receiver, emitter) pair has
+reported or when its deadline (measured from its first sample) has passed; epochs close
+in order; a sample for a closed epoch is late and counted; an epoch nobody reported for
+is closed empty (the estimator then predicts) once a later one is due, so the tracker's
+state advances one epoch at a time as in the offline simulator.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...estimators import Estimator
+from ...model import TARGET_ID, EpochData, Estimate, ToaSample, parse_entity
+
+
+def sample_order(s: ToaSample) -> tuple:
+    """The offline simulator's order (anchors by index, each hearing the target then the
+    mobiles; then the mobiles' phi): the solvers see the same problem, not a permutation
+    that arrival order made up."""
+    rk, ri = parse_entity(s.receiver)
+    ek, ei = parse_entity(s.emitter)
+    return (rk != "anchor", ri, ek != "target", ei)
+
+
+@dataclass
+class _Pending:
+    first: float  # wall time of the first sample
+    samples: dict[tuple[str, str], ToaSample] = field(default_factory=dict)
+
+
+@dataclass
+class ClosedEpoch:
+    epoch: int
+    samples: list[ToaSample]
+    first_arrival: float | None  # None: nobody reported this epoch
+    closed_at: float
+    expected: set[str]  # receivers expected when it closed
+    reason: str  # "complete" | "deadline" | "empty"
+
+    @property
+    def missing(self) -> list[str]:
+        return sorted(self.expected - {s.receiver for s in self.samples})
+
+
+class EpochAssembler:
+    """Buffers samples per epoch; `due(now)` returns the epochs ready to estimate."""
+
+    def __init__(self, deadline_s: float, mobiles: list[str], target: str = TARGET_ID,
+                 anchors: list[str] | None = None):
+        self.deadline = float(deadline_s)
+        self.mobiles = list(mobiles)
+        self.target = target
+        self.anchors: set[str] = set(anchors or [])
+        self.pending: dict[int, _Pending] = {}
+        self.next_epoch: int | None = None  # set by the first sample seen
+        self.late = 0
+        self.late_by_receiver: dict[str, int] = {}
+        self.duplicates = 0
+
+    def discover(self, anchor: str) -> bool:
+        """An anchor became known (from a sample or its liveliness token); True if new."""
+        if anchor in self.anchors:
+            return False
+        self.anchors.add(anchor)
+        return True
+
+    def expected_receivers(self) -> set[str]:
+        return set(self.anchors) | set(self.mobiles)
+
+    def expected_pairs(self) -> set[tuple[str, str]]:
+        emitters = [self.target, *self.mobiles]
+        pairs = {(a, e) for a in self.anchors for e in emitters}
+        pairs |= {(m, self.target) for m in self.mobiles}
+        return pairs
+
+    def add(self, epoch: int, sample: ToaSample, now: float | None = None) -> str:
+        """Take one sample: "accepted", "late" (its epoch already closed) or "duplicate"."""
+        now = time.time() if now is None else now
+        if sample.receiver.startswith("anchor/"):
+            self.discover(sample.receiver)
+        if self.next_epoch is None:
+            self.next_epoch = epoch
+        if epoch < self.next_epoch:
+            self.late += 1
+            self.late_by_receiver[sample.receiver] = self.late_by_receiver.get(
+                sample.receiver, 0) + 1
+            return "late"
+        p = self.pending.setdefault(epoch, _Pending(first=now))
+        key = (sample.receiver, sample.emitter)
+        if key in p.samples:
+            self.duplicates += 1
+            return "duplicate"
+        p.samples[key] = sample
+        return "accepted"
+
+    def complete(self, epoch: int) -> bool:
+        p = self.pending.get(epoch)
+        return p is not None and self.expected_pairs() <= set(p.samples)
+
+    def _ready(self, epoch: int, now: float) -> str | None:
+        p = self.pending.get(epoch)
+        if p is None:
+            return None
+        if self.complete(epoch):
+            return "complete"
+        if now >= p.first + self.deadline:
+            return "deadline"
+        return None
+
+    def next_due(self) -> float | None:
+        """Wall time at which the oldest pending epoch hits its deadline."""
+        if not self.pending:
+            return None
+        return min(p.first for p in self.pending.values()) + self.deadline
+
+    def due(self, now: float | None = None) -> list[ClosedEpoch]:
+        now = time.time() if now is None else now
+        out: list[ClosedEpoch] = []
+        while self.next_epoch is not None and self.pending:
+            j = self.next_epoch
+            reason = self._ready(j, now)
+            if reason is None and j not in self.pending:
+                later = min(self.pending)
+                if self._ready(later, now) is None:
+                    break
+                reason = "empty"
+            if reason is None:
+                break
+            p = self.pending.pop(j, None)
+            samples = sorted(p.samples.values(), key=sample_order) if p else []
+            out.append(ClosedEpoch(epoch=j, samples=samples,
+                                   first_arrival=p.first if p else None, closed_at=now,
+                                   expected=self.expected_receivers(), reason=reason))
+            self.next_epoch = j + 1
+        return out
+
+
+class FusionCore:
+    """Runs the estimator on closed epochs with the commands the mobiles executed."""
+
+    def __init__(self, estimator: Estimator, epoch_interval: float, mobiles: list[str]):
+        self.estimator = estimator
+        self.dt = float(epoch_interval)
+        self.mobiles = list(mobiles)
+        self.commands: dict[str, dict[int, np.ndarray]] = {m: {} for m in self.mobiles}
+
+    @staticmethod
+    def warm_up(sc, name: str) -> None:
+        """Solve two synthetic epochs (another seed) on a throwaway estimator: the first
+        solve of a process imports and compiles (~100 ms), which would make epoch 0's
+        estimate, and so the mobiles' first command, late. Throwaway, because a used
+        estimator's compiled problems keep solver state across reset() (results would then
+        differ from the offline simulator's at solver tolerance)."""
+        from ...estimators import for_scenario
+        from ...simulator import simulate_run
+
+        simulate_run(sc, name, seed=sc.seed + 104729, estimator=for_scenario(sc, name), epochs=2)
+
+    def on_command(self, mobile: str, epoch: int, velocity) -> None:
+        if mobile in self.commands:
+            self.commands[mobile][epoch] = np.asarray(velocity, dtype=float)
+
+    def controls(self, epoch: int) -> dict[str, np.ndarray]:
+        """Velocity each mobile executed over [epoch-1, epoch]: the command issued at epoch-1,
+        or the last earlier one it held."""
+        out = {}
+        for m, cmds in self.commands.items():
+            older = [e for e in cmds if e <= epoch - 1]
+            if older:
+                out[m] = cmds[max(older)]
+            for e in [e for e in cmds if e < epoch - 50]:
+                del cmds[e]
+        return out
+
+    def estimate(self, closed: ClosedEpoch) -> Estimate:
+        data = EpochData(epoch=closed.epoch, time=closed.epoch * self.dt, samples=closed.samples)
+        t0 = time.perf_counter()
+        est = self.estimator.step(data, self.controls(closed.epoch), closed.expected)
+        if not est.solve_s:
+            est.solve_s = time.perf_counter() - t0
+        return est

@@ -1,0 +1,113 @@
+"""`toatrack fusion`: gathers TOA samples per epoch, estimates, publishes the Estimate.
+
+Anchors are discovered from their samples and their liveliness tokens, never listed."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import zenoh
+
+from ... import messages, transport
+from ...estimators import ESTIMATOR_NAMES, for_scenario
+from ...model import STATUS_OK
+from .. import base_parser, load
+from . import EpochAssembler, FusionCore
+
+
+def build_parser():
+    p = base_parser("fusion", __doc__)
+    p.add_argument("--estimator", default="wmma", choices=ESTIMATOR_NAMES)
+    p.add_argument("--deadline-ms", type=float, default=None,
+                   help="wait this long after an epoch's first sample "
+                        "(default: 40%% of the epoch's wall interval)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    sc = load(args)
+    deadline = (args.deadline_ms / 1e3 if args.deadline_ms is not None
+                else 0.4 * sc.epoch_interval / args.speed)
+    estimator = for_scenario(sc, args.estimator)
+    estimator.reset()
+    with transport.Service("fusion", args.id, args) as svc:
+        asm = EpochAssembler(deadline, sc.mobile_ids)
+        core = FusionCore(estimator, sc.epoch_interval, sc.mobile_ids)
+        FusionCore.warm_up(sc, args.estimator)
+        lock = threading.Lock()
+        wake = threading.Event()
+        pub = svc.session.declare_publisher(svc.keys.estimate())
+        state = {"estimated": 0, "degraded": 0, "predicted": 0, "last_epoch": -1,
+                 "anchors": [], "late": 0, "estimator": args.estimator,
+                 "deadline_ms": deadline * 1e3}
+
+        def on_toa(msg: messages.Toa, _s) -> None:
+            with lock:
+                verdict = asm.add(msg.epoch, msg.sample())
+            if verdict == "late":
+                svc.counters.count_late(messages.TOA)
+            wake.set()
+
+        def on_cmd(msg: messages.CommandMsg, _s) -> None:
+            with lock:
+                core.on_command(msg.mobile, msg.epoch, msg.velocity)
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            try:
+                pk = messages.parse_key(str(sample.key_expr))
+            except messages.InvalidMessage:
+                return
+            if sample.kind == zenoh.SampleKind.PUT and pk.service == "anchor":
+                with lock:
+                    if asm.discover(f"anchor/{pk.ident}"):
+                        svc.log.info("discovered anchor/%s", pk.ident)
+            elif pk.service == "anchor":
+                svc.log.warning("anchor/%s lost (liveliness token gone)", pk.ident)
+
+        subs = [
+            svc.session.declare_subscriber(
+                svc.keys.toa_all(), transport.receive(svc, messages.TOA, sc.dimension, on_toa)),
+            svc.session.declare_subscriber(
+                svc.keys.cmd_all(), transport.receive(svc, messages.COMMAND, sc.dimension,
+                                                      on_cmd)),
+            svc.session.liveliness().declare_subscriber(svc.keys.health_all("anchor"),
+                                                        on_alive, history=True),
+        ]
+
+        def status() -> dict:
+            with lock:
+                state["anchors"] = sorted(asm.anchors)
+                state["late"] = asm.late
+                state["late_by_receiver"] = dict(asm.late_by_receiver)
+                state["pending"] = sorted(asm.pending)
+            return dict(state)
+
+        svc.wait_for(transport.wait_list(args.wait_for, ["recorder/0"]), args.wait_timeout)
+        svc.ready(status)
+        while svc.running():
+            with lock:
+                nd = asm.next_due()
+            wait = 0.05 if nd is None else min(0.05, max(0.0, nd - time.time()))
+            wake.wait(wait)
+            wake.clear()
+            with lock:
+                closed = asm.due()
+            for c in closed:
+                est = core.estimate(c)
+                latency = 0.0 if c.first_arrival is None else time.time() - c.first_arrival
+                pub.put(messages.encode(messages.EstimateMsg.from_estimate(svc.run, est,
+                                                                           latency)))
+                state["estimated"] += 1
+                state["last_epoch"] = c.epoch
+                if est.status != STATUS_OK:
+                    state[est.status] = state.get(est.status, 0) + 1
+        for s in subs:
+            s.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""A mobile sensor: a vehicle that applies the navigator's velocity commands, emits its
+own signal and measures the target's (phi, eq. 3).
+
+Kinematics match the offline simulator exactly: z_0 = start and, when the target's epoch j
+emission arrives, z_j = z_{j-1} + dT cap(u_{j-1}) with u_{j-1} the command issued for epoch
+j-1's estimate; a command that is late is not waited for, the last one is held."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from ... import messages
+from ...measurement import MeasurementModel
+from ...model import TARGET_ID, mobile_id
+from ...scenario import Scenario
+from ...world import MobileVehicle
+
+
+class MobileNode:
+    """Vehicle + emitter + phi receiver for one mobile sensor (no I/O)."""
+
+    def __init__(self, sc: Scenario, index: int, run: str, seed: int | None = None):
+        if not 0 <= index < len(sc.mobiles):
+            raise ValueError(f"mobile index {index} not in 0..{len(sc.mobiles) - 1}")
+        spec = sc.mobiles[index]
+        self.id = mobile_id(index)
+        self.run = run
+        self.dt = sc.epoch_interval
+        self.vehicle = MobileVehicle(spec.start, spec.max_speed)
+        self.model = MeasurementModel.from_scenario(sc, seed=seed)
+        self.epoch = -1  # the epoch whose position the vehicle holds
+        self.commands: dict[int, np.ndarray] = {}
+        self.held = 0  # epochs moved on a held (late or missing) command
+        self._lock = threading.Lock()
+
+    def on_command(self, cmd: messages.CommandMsg) -> None:
+        with self._lock:
+            if cmd.epoch >= self.epoch:  # a command for an epoch already moved past is useless
+                self.commands[cmd.epoch] = np.asarray(cmd.velocity, dtype=float)
+
+    def on_target(self, em: messages.Emission) -> tuple[messages.Emission, messages.Toa] | None:
+        """The target emitted epoch j: move to z_j, emit, measure phi. None if stale."""
+        j = em.epoch
+        with self._lock:
+            if j <= self.epoch:
+                return None
+            if self.epoch < 0:
+                self.epoch = 0  # z_0 = start; later epochs move from here
+            while self.epoch < j:
+                cmd = self.commands.pop(self.epoch, None)
+                if cmd is None:
+                    self.held += 1
+                self.vehicle.advance(cmd, self.dt)
+                self.epoch += 1
+            for e in [e for e in self.commands if e < self.epoch]:
+                del self.commands[e]
+            z = self.vehicle.position.copy()
+            vel = self.vehicle.velocity.copy()
+        t = j * self.dt
+        own = messages.Emission(run=self.run, epoch=j, emitter=self.id,
+                                t_emit=self.model.emission_time(j, self.id, t),
+                                position=[float(v) for v in z],
+                                velocity=[float(v) for v in vel], sent=time.time())
+        phi = self.model.toa(j, self.id, TARGET_ID, z, np.asarray(em.position), em.t_emit)
+        toa = messages.Toa(run=self.run, epoch=j, receiver=self.id, emitter=TARGET_ID,
+                           toa=phi, receiver_position=None, sent=time.time())
+        return own, toa

@@ -1,0 +1,62 @@
+"""`toatrack mobile --id K`: one mobile sensor process."""
+
+from __future__ import annotations
+
+import queue
+import sys
+import time
+
+from ... import messages, transport
+from ...model import TARGET_ID
+from .. import base_parser, load
+from . import MobileNode
+
+
+def build_parser():
+    p = base_parser("mobile", __doc__)
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: scenario's)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    sc = load(args)
+    index = int(args.id)
+    with transport.Service("mobile", index, args) as svc:
+        node = MobileNode(sc, index, svc.run, seed=args.seed)
+        inbox: queue.Queue = queue.Queue()
+        pub_truth = svc.session.declare_publisher(svc.keys.truth(node.id))
+        pub_phi = svc.session.declare_publisher(svc.keys.toa(node.id, TARGET_ID))
+        state = {"epoch": -1, "position": node.vehicle.position.tolist(), "held": 0}
+
+        sub_cmd = svc.session.declare_subscriber(
+            svc.keys.cmd(node.id),
+            transport.receive(svc, messages.COMMAND, sc.dimension,
+                              lambda m, _s: node.on_command(m)))
+        sub_truth = svc.session.declare_subscriber(
+            svc.keys.truth(TARGET_ID),
+            transport.receive(svc, messages.EMISSION, sc.dimension, lambda m, _s: inbox.put(m)))
+        svc.wait_for(transport.wait_list(args.wait_for,
+                                         ["fusion/0", "navigator/0", "recorder/0"]),
+                     args.wait_timeout)
+        svc.ready(lambda: dict(state))
+        while svc.running():
+            try:
+                em = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            out = node.on_target(em)
+            if out is None:
+                continue
+            own, phi = out
+            pub_truth.put(messages.encode(own))
+            pub_phi.put(messages.encode(phi))
+            state.update(epoch=own.epoch, position=own.position, held=node.held,
+                         published_at=time.time())
+        for obj in (sub_cmd, sub_truth, pub_truth, pub_phi):
+            obj.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

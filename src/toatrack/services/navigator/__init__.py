@@ -1,0 +1,26 @@
+"""The navigator: one velocity command per mobile sensor for each estimate (cubic law).
+It never reads truth; it runs the very CubicNavigator the offline simulator runs."""
+
+from __future__ import annotations
+
+from ... import messages
+from ...navigation import CubicNavigator
+from ...scenario import Scenario
+
+
+class NavigatorCore:
+    """Estimate message -> command messages, in epoch order (older estimates ignored)."""
+
+    def __init__(self, sc: Scenario, run: str):
+        self.run = run
+        self.nav = CubicNavigator(sc.navigation, sc.epoch_interval,
+                                  {k: m.max_speed for k, m in zip(sc.mobile_ids, sc.mobiles,
+                                                                  strict=True)})
+        self.last_epoch = -1
+
+    def commands(self, msg: messages.EstimateMsg) -> list[messages.CommandMsg]:
+        if msg.epoch <= self.last_epoch:
+            return []
+        self.last_epoch = msg.epoch
+        cmds = self.nav.commands(msg.to_estimate())
+        return [messages.CommandMsg.from_command(self.run, msg.epoch, c) for c in cmds.values()]

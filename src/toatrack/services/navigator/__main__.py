@@ -1,0 +1,47 @@
+"""`toatrack navigator`: subscribes to estimates, publishes VelocityCommands."""
+
+from __future__ import annotations
+
+import queue
+import sys
+
+from ... import messages, transport
+from .. import base_parser, load
+from . import NavigatorCore
+
+
+def build_parser():
+    return base_parser("navigator", __doc__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    sc = load(args)
+    with transport.Service("navigator", args.id, args) as svc:
+        core = NavigatorCore(sc, svc.run)
+        inbox: queue.Queue = queue.Queue()
+        pubs = {k: svc.session.declare_publisher(svc.keys.cmd(k)) for k in sc.mobile_ids}
+        state = {"last_epoch": -1, "commands": 0}
+        sub = svc.session.declare_subscriber(
+            svc.keys.estimate_all(),
+            transport.receive(svc, messages.ESTIMATE, sc.dimension, lambda m, _s: inbox.put(m)))
+        svc.wait_for(transport.wait_list(args.wait_for, ["fusion/0", "recorder/0"]),
+                     args.wait_timeout)
+        svc.ready(lambda: dict(state))
+        while svc.running():
+            try:
+                est = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            for cmd in core.commands(est):
+                pubs[cmd.mobile].put(messages.encode(cmd))
+                state["commands"] += 1
+            state["last_epoch"] = core.last_epoch
+        sub.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
