@@ -89,6 +89,9 @@ class EstimatorSpec:
     min_anchors: int  # fewer anchor samples for an emitter -> no solve for it
     kalman_process_noise: float | None  # target CV process noise PSD (m^2/s^3); None = tuned
     kalman_mobile_process_noise: float  # mobile CV process noise PSD around commanded motion
+    linear_box: bool = True  # SDP: add the per-axis linear box a <= y <= b to the RLT rows
+    trust_radius: float = 10.0  # SDP: y_s, t_s <= (rho network radii)^2 (compact optimum)
+    tiebreak: float = 0.0  # SDP: small weight on the sum of per-block residuals (24 as printed: 0)
 
 
 @dataclass(frozen=True)
@@ -261,6 +264,12 @@ class _Reader:
             raise self.error(key, f"must be <= {high}, got {value}")
         return value
 
+    def boolean(self, key, default=...) -> bool:
+        value = self.get(key, default)
+        if not isinstance(value, bool):
+            raise self.error(key, f"must be true or false, got {value!r}")
+        return value
+
     def string(self, key, default=..., *, choices=None) -> str:
         value = self.get(key, default)
         if not isinstance(value, str):
@@ -363,6 +372,9 @@ def parse_scenario(raw: dict, source: str = "") -> Scenario:
         kalman_process_noise=kpn_value,
         kalman_mobile_process_noise=e.number("kalman_mobile_process_noise", 0.01, low=0.0,
                                              low_open=True),
+        linear_box=e.boolean("linear_box", True),
+        trust_radius=e.number("trust_radius", 10.0, low=1.0),
+        tiebreak=e.number("tiebreak", 0.0, low=0.0),
     )
     e.finish()
 

@@ -15,7 +15,9 @@ def make_estimator(name: str, setup: TrackerSetup) -> Estimator:
     if name in ("mma", "mma-joint", "wmma", "wmma-separate"):
         from .sdp import SdpTracker
 
-        return SdpTracker(setup, variant=name)
+        st = setup.settings
+        return SdpTracker(setup, variant=name, linear_box=st.linear_box,
+                          trust_radius=st.trust_radius, tiebreak=st.tiebreak)
     raise ValueError(f"unknown estimator {name!r}; choose from {', '.join(ESTIMATOR_NAMES)}")
 
 
