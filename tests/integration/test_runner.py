@@ -1,0 +1,123 @@
+"""`toatrack launch` as a process: a normal run, SIGTERM mid-run, SIGKILL of the runner."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from toatrack.recording import verify
+
+from .conftest import free_port, listening_ports, pid_alive
+
+pytestmark = pytest.mark.integration
+
+
+def launch(tmp_path, run_id, *extra):
+    port = free_port()
+    cmd = [sys.executable, "-m", "toatrack.launch", "example1", "--run-id", run_id,
+           "--out", str(tmp_path), "--port", str(port), "--quiet", *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    return proc, port
+
+
+def child_pids(log_path) -> set[int]:
+    text = log_path.read_text() if log_path.exists() else ""
+    return {int(p) for p in re.findall(r"\(pid (\d+)\)", text)}
+
+
+def wait_for_line(log_path, needle, timeout=90.0) -> None:
+    end = time.time() + timeout
+    while time.time() < end:
+        if log_path.exists() and needle in log_path.read_text():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"no {needle!r} in {log_path}")
+
+
+def reap(proc, pids, port):
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+    for p in pids:
+        try:
+            os.killpg(p, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+def assert_nothing_left(pids, port, timeout=10.0):
+    end = time.time() + timeout
+    while time.time() < end and ([p for p in pids if pid_alive(p)]
+                                 or port in listening_ports()):
+        time.sleep(0.1)
+    assert not [p for p in pids if pid_alive(p)], "orphans left"
+    assert port not in listening_ports()
+
+
+def test_launch_completes_and_prints_the_summary(tmp_path):
+    proc, port = launch(tmp_path, "cli-ok", "--epochs", "12", "--speed", "8")
+    pids: set[int] = set()
+    try:
+        out, err = proc.communicate(timeout=120)
+        pids = child_pids(tmp_path / "cli-ok" / "launch.log")
+        assert proc.returncode == 0, err.decode()[-3000:]
+        summary = json.loads(out)
+        assert summary["epochs_estimated"] >= 12 * 0.95
+        assert "epochs estimated" in err.decode()  # the progress line
+        verify(tmp_path / "cli-ok" / "cli-ok.rrd")
+        log = (tmp_path / "cli-ok" / "launch.log").read_text()
+        assert "[fusion] " in log and "[anchor-14] " in log  # prefixed service lines
+    finally:
+        reap(proc, pids, port)
+    assert len(pids) == 21
+    assert_nothing_left(pids, port)
+
+
+def test_sigterm_to_the_runner_leaves_a_complete_recording(tmp_path):
+    log = tmp_path / "cli-term" / "launch.log"
+    proc, port = launch(tmp_path, "cli-term", "--epochs", "200", "--speed", "5")
+    pids: set[int] = set()
+    try:
+        wait_for_line(log, "clock starts")
+        time.sleep(2.0)
+        pids = child_pids(log)
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=60)
+        assert proc.returncode == 1  # stopped before the run completed
+        summary = json.loads((tmp_path / "cli-term" / "summary.json").read_text())
+        assert 3 <= summary["epochs_estimated"] < 200
+        verify(tmp_path / "cli-term" / "cli-term.rrd")
+    finally:
+        reap(proc, pids, port)
+    assert_nothing_left(pids, port)
+
+
+def test_sigkill_to_the_runner_leaves_no_orphan(tmp_path):
+    log = tmp_path / "cli-kill" / "launch.log"
+    proc, port = launch(tmp_path, "cli-kill", "--epochs", "200", "--speed", "5")
+    pids: set[int] = set()
+    try:
+        wait_for_line(log, "clock starts")
+        time.sleep(1.0)
+        pids = child_pids(log)
+        assert len(pids) == 21
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        assert_nothing_left(pids, port, timeout=15.0)
+        # the children got SIGTERM (PDEATHSIG): the recorder still closed its recording
+        end = time.time() + 10
+        while time.time() < end and not (tmp_path / "cli-kill" / "summary.json").exists():
+            time.sleep(0.1)
+        verify(tmp_path / "cli-kill" / "cli-kill.rrd")
+    finally:
+        reap(proc, pids, port)
