@@ -52,13 +52,16 @@ class Child:
 
 
 class Runner:
-    """Starts, watches and stops one run's processes (also used by the integration tests)."""
+    """Starts, watches and stops one run's processes (also used by the integration tests).
+
+    Every service line goes to DIR/<run>/launch.log prefixed with its process name, and is
+    echoed to `log` (default stderr; None: the file only)."""
 
     def __init__(self, scenario: str = "example1", *, run_id: str | None = None,
                  out: Path | str = "runs", port: int = 7447, speed: float = 5.0,
                  epochs: int | None = None, estimator: str = "wmma",
                  deadline_ms: float | None = None, overrides: list[str] | None = None,
-                 anchor_args: list[str] | None = None, log: TextIO | None = None,
+                 anchor_args: list[str] | None = None, log: TextIO | None | str = "stderr",
                  log_level: str = "INFO", grace_s: float = 5.0):
         self.scenario_arg = scenario
         self.sc = load_scenario(scenario, overrides or [])
@@ -87,7 +90,7 @@ class Runner:
             router=self.router, overrides=overrides or [])) for p in specs}
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = open(self.run_dir / "launch.log", "a", buffering=1)  # noqa: SIM115
-        self._log = log if log is not None else sys.stderr
+        self._log = sys.stderr if log == "stderr" else log  # None: launch.log only
         self._log_lock = threading.Lock()
         self.session: zenoh.Session | None = None
         self.stop = threading.Event()

@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from toatrack import messages, transport
-from toatrack.recording import _chunks
+from toatrack.recording import read_events
 
 from .conftest import log_of
 
@@ -25,16 +25,6 @@ def wait_epoch(r, epoch: int, timeout: float = 60.0) -> None:
     while time.time() < end and max(r.estimates, default=-1) < epoch:
         time.sleep(0.05)
     assert max(r.estimates, default=-1) >= epoch, log_of(r)
-
-
-def events(rrd) -> list[str]:
-    out = []
-    for c in _chunks(rrd):
-        if c.entity_path.lstrip("/") == "events":
-            rb = c.to_record_batch()
-            for row in rb.column("TextLog:text").to_pylist():
-                out += row or []
-    return out
 
 
 def test_anchor_killed_then_restarted(make_runner):
@@ -60,7 +50,7 @@ def test_anchor_killed_then_restarted(make_runner):
     assert after and all("anchor/3" not in e.missing for e in after)
     assert all(e.status == "ok" for e in after)
     assert len(r.estimates) >= 0.95 * 45
-    ev = events(r.run_dir / "kill-anchor.rrd")
+    ev = read_events(r.run_dir / "kill-anchor.rrd")
     assert "anchor/3 lost" in ev and ev.count("anchor/3 joined") == 2
     summary = json.loads((r.run_dir / "summary.json").read_text())
     assert summary["status_counts"]["degraded"] >= 9
