@@ -18,6 +18,7 @@ from rerun.chunk import RrdReader
 from toatrack.model import Estimate, VelocityCommand
 from toatrack.recording import (
     RunRecording,
+    optimize,
     read_entities,
     read_events,
     read_static_entities,
@@ -118,6 +119,18 @@ def test_synthetic_run_has_every_entity_at_every_epoch(tmp_path):
     assert sorted(_column(path, "metrics/error/target", "epoch")) == list(range(epochs))
     times = _column(path, "metrics/error/target", "time")
     assert len(times) == epochs and all(t is not None for t in times)
+
+
+def test_optimize_keeps_the_content(tmp_path):
+    path = tmp_path / "opt.rrd"
+    with RunRecording("test-opt", path, capture_radius=0.5) as rec:
+        _synthetic_run(rec, 4)
+    before = read_entities(path)
+    optimize(path)
+    verify(path)
+    assert read_entities(path) == before
+    assert "world/anchors" in read_static_entities(path)
+    assert RrdReader(str(path)).blueprints(), "the default blueprint survives"
 
 
 def test_errors_against_truth(tmp_path):

@@ -78,6 +78,7 @@ __all__ = [
     "read_static_entities",
     "read_events",
     "verify",
+    "optimize",
     "rerun_executable",
     "world_path",
     "TARGET_COLOR_TRUTH",
@@ -111,6 +112,9 @@ _POINT_ANCHOR = rr.Radius.ui_points(5.0)
 _LINE_TRUTH = rr.Radius.ui_points(1.5)
 _LINE_ESTIMATE = rr.Radius.ui_points(1.0)
 
+_UNIT_CIRCLE = np.column_stack(
+    [np.cos(np.linspace(0.0, 2.0 * math.pi, 49)), np.sin(np.linspace(0.0, 2.0 * math.pi, 49))]
+)
 _LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 
 
@@ -286,6 +290,8 @@ class RunRecording:
           persisting degraded/predicted status (the next line counts the ones not shown)
       write_footer: passed to RecordingStream.save (footer = chunk manifest, kept in memory)
       blueprint: a blueprint to use instead of default_blueprint(...)
+      flush_tick_s: Rerun's batcher writes a chunk per entity this often (its default 0.2 s
+          makes ~5x more, smaller chunks; only a SIGKILL loses up to this much)
     """
 
     def __init__(
@@ -303,6 +309,7 @@ class RunRecording:
         late_event_every: int = 10,
         write_footer: bool = True,
         blueprint: rrb.BlueprintLike | None = None,
+        flush_tick_s: float = 1.0,
     ) -> None:
         if dimension not in (2, 3):
             raise ValueError(f"dimension must be 2 or 3, not {dimension!r}")
@@ -349,7 +356,10 @@ class RunRecording:
         self.counts = {"truth": 0, "toa": 0, "estimate": 0, "command": 0, "event": 0}
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._rec = rr.RecordingStream(app_id, recording_id=run_id)
+        self._rec = rr.RecordingStream(
+            app_id, recording_id=run_id,
+            batcher_config=rr.ChunkBatcherConfig(flush_tick=float(flush_tick_s)),
+        )
         self._rec.set_log_time_enabled(False)
         self._rec.send_recording_name(run_id)
         if blueprint is None:
@@ -407,6 +417,8 @@ class RunRecording:
             self._last_epoch = epoch
 
     def _style_once(self, path: str, *archetypes) -> None:
+        # callers on hot paths test `path not in self._styled` first: building the archetype
+        # costs more than logging it
         if path not in self._styled:
             self._styled.add(path)
             self._rec.log(path, *archetypes, static=True)
@@ -542,13 +554,13 @@ class RunRecording:
             self._rec.log(base + "/truth", self._k.point(p))
             self._trail(base + "/truth_trail", p)
             if self.capture_radius and emitter == "target/0" and self.dimension == 2:
-                ang = np.linspace(0.0, 2.0 * math.pi, 49)
-                circle = p + self.capture_radius * np.column_stack([np.cos(ang), np.sin(ang)])
-                self._style_once(
-                    "world/target/capture_zone",
-                    self._Strips.from_fields(colors=[CAPTURE_COLOR], radii=[_LINE_ESTIMATE]),
-                )
-                self._rec.log("world/target/capture_zone", self._k.strip(circle))
+                if "world/target/capture_zone" not in self._styled:
+                    self._style_once(
+                        "world/target/capture_zone",
+                        self._Strips.from_fields(colors=[CAPTURE_COLOR], radii=[_LINE_ESTIMATE]),
+                    )
+                self._rec.log("world/target/capture_zone",
+                              self._k.strip(p + self.capture_radius * _UNIT_CIRCLE))
             self._remember_truth(emitter, int(epoch), p)
             est = self._estimates.get(int(epoch))
             if est is not None and emitter in est[0]:
@@ -640,10 +652,11 @@ class RunRecording:
                 while len(self._estimates) > self._history:
                     self._estimates.popitem(last=False)
             if latency_s is not None:
-                self._style_once(
-                    "metrics/latency/fusion",
-                    rr.SeriesLines(colors=[LATENCY_COLOR], names=["fusion latency"]),
-                )
+                if "metrics/latency/fusion" not in self._styled:
+                    self._style_once(
+                        "metrics/latency/fusion",
+                        rr.SeriesLines(colors=[LATENCY_COLOR], names=["fusion latency"]),
+                    )
                 self._rec.log("metrics/latency/fusion", _scalar(1e3 * float(latency_s)))
             name = _safe_segment(estimate.estimator or "estimator").replace("/", "_")
             spath = f"metrics/solve_time/{name}"
@@ -656,11 +669,13 @@ class RunRecording:
             self._rec.log("metrics/n_toa", _scalar(float(estimate.n_toa)))
             if self.capture_radius is not None and estimate.mobiles:
                 # a constant: a sample every 10 epochs draws the same line at a tenth of the cost
-                if "metrics/range/capture_radius" not in self._styled or epoch % 10 == 0:
+                if "metrics/range/capture_radius" not in self._styled:
                     self._style_once(
                         "metrics/range/capture_radius",
                         rr.SeriesLines(colors=[TARGET_COLOR_TRUTH], names=["capture radius"]),
                     )
+                    self._rec.log("metrics/range/capture_radius", _scalar(self.capture_radius))
+                elif epoch % 10 == 0:
                     self._rec.log("metrics/range/capture_radius", _scalar(self.capture_radius))
             status = (estimate.status, estimate.estimator, int(estimate.iterations),
                       tuple(estimate.missing), estimate.detail)
@@ -865,6 +880,25 @@ def rerun_executable() -> str:
     if found is None:
         raise FileNotFoundError("no `rerun` executable next to the interpreter or on PATH")
     return found
+
+
+def optimize(path: Path | str, timeout_s: float = 300.0) -> None:
+    """Compact a closed recording in place with `rerun rrd optimize` (many small chunks ->
+    few large ones: a live run's file shrinks ~3x and loads faster). Atomic: the original
+    stays if anything fails (RuntimeError with the tool's output)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".optimizing")
+    proc = subprocess.run(
+        [rerun_executable(), "rrd", "optimize", str(path), "-o", str(tmp)],
+        capture_output=True, text=True, timeout=timeout_s, stdin=subprocess.DEVNULL,
+    )
+    if proc.returncode != 0 or not tmp.exists():
+        tmp.unlink(missing_ok=True)
+        raise RuntimeError(
+            f"rerun rrd optimize {path} failed (exit {proc.returncode}):\n"
+            f"{proc.stdout}{proc.stderr}"
+        )
+    os.replace(tmp, path)
 
 
 def verify(path: Path | str, timeout_s: float = 60.0) -> None:
