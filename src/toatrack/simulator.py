@@ -135,9 +135,6 @@ def _record_epoch(rec, j, emitters, y, vy, world, data, estimate, cmds) -> None:
                      truth_mobiles={k: z for k, z in emitters.items() if k != TARGET_ID})
     for c in cmds.values():
         rec.log_command(j, c)
-    if estimate.status != "ok":
-        rec.log_event(f"epoch {j}: {estimate.status} {estimate.detail}".strip(),
-                      level="WARN", epoch=j)
 
 
 # --------------------------------------------------------------------------- Monte Carlo
