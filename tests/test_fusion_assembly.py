@@ -149,3 +149,35 @@ def test_run_summary_keys_and_late(sc):
     assert out["target_rmse_m"] == 0.0 and out["mobile_rmse_m"] == pytest.approx(0.4)
     assert out["capture_epoch"] == 0 and out["epochs_estimated"] == 2
     assert out["messages"]["toa"]["late"] == 3 and out["messages"]["cmd"]["received"] == 0
+
+
+def test_epoch_clock_real_time_factor():
+    import threading
+
+    from toatrack.transport import EpochClock
+
+    c = EpochClock(epoch_interval=1.0, speed=5.0, t0=100.0)
+    assert c.wall_interval == pytest.approx(0.2)
+    assert c.wall_time(10) == pytest.approx(102.0) and c.sim_time(10) == 10.0
+    stop = threading.Event()
+    stop.set()
+    assert EpochClock(1.0, 1.0).sleep_until(100, stop) is False
+    with pytest.raises(ValueError):
+        EpochClock(1.0, 0.0)
+
+
+def test_zenoh_config_is_loopback_peer_without_multicast():
+    import json
+
+    from toatrack.transport import wait_list, zenoh_config
+
+    conf = zenoh_config("peer", ["tcp/127.0.0.1:17000"], None)
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:17000"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is True
+    assert json.loads(zenoh_config("router").get_json("listen/endpoints")) == [
+        "tcp/127.0.0.1:7447"]
+    assert wait_list(None, ["a/0"]) == ["a/0"] and wait_list("", ["a/0"]) == []
+    assert wait_list("fusion/0, recorder/0", []) == ["fusion/0", "recorder/0"]

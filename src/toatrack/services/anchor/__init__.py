@@ -51,6 +51,10 @@ class AnchorSensor:
         self.run = run
         self.model = MeasurementModel.from_scenario(sc, seed=seed)
 
+    def warm_up(self) -> None:
+        """One throwaway draw: the first one of a process is slow (imports, caches)."""
+        self.model.toa(0, self.id, "target/0", self.position, self.position, 0.0)
+
     def measure(self, em: messages.Emission) -> messages.Toa:
         toa = self.model.toa(em.epoch, self.id, em.emitter, self.position,
                              np.asarray(em.position), em.t_emit)

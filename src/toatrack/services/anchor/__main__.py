@@ -30,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
         delays = DelayModel(args.jitter, args.delay_ms, args.jitter_ms, args.jitter_sigma,
                             seed=(sc.seed * 7919 + index) & 0xFFFFFFFF)
         queue = DelayQueue()
+        sensor.warm_up()
         state = {"published": 0, "last_epoch": -1, "position": sensor.position.tolist()}
 
         def on_emission(em: messages.Emission, _sample) -> None:

@@ -96,10 +96,19 @@ def main(argv: list[str] | None = None) -> int:
             with lock:
                 closed = asm.due()
             for c in closed:
-                est = core.estimate(c)
-                latency = 0.0 if c.first_arrival is None else time.time() - c.first_arrival
-                pub.put(messages.encode(messages.EstimateMsg.from_estimate(svc.run, est,
-                                                                           latency)))
+                try:
+                    est = core.estimate(c)
+                    latency = 0.0 if c.first_arrival is None else time.time() - c.first_arrival
+                    msg = messages.EstimateMsg.from_estimate(svc.run, est, latency)
+                    payload = messages.encode(msg)
+                    messages.decode(messages.ESTIMATE, payload, svc.run, sc.dimension)
+                except messages.InvalidMessage as err:  # e.g. no fix yet: NaN position
+                    svc.counters.drop("estimate-out", err, svc.keys.estimate())
+                    continue
+                except Exception:
+                    svc.log.exception("estimator failed on epoch %d", c.epoch)
+                    continue
+                pub.put(payload)
                 state["estimated"] += 1
                 state["last_epoch"] = c.epoch
                 if est.status != STATUS_OK:

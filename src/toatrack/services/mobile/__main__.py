@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     index = int(args.id)
     with transport.Service("mobile", index, args) as svc:
         node = MobileNode(sc, index, svc.run, seed=args.seed)
+        node.model.toa(0, node.id, TARGET_ID, node.vehicle.position, node.vehicle.position, 0.0)
         inbox: queue.Queue = queue.Queue()
         pub_truth = svc.session.declare_publisher(svc.keys.truth(node.id))
         pub_phi = svc.session.declare_publisher(svc.keys.toa(node.id, TARGET_ID))
