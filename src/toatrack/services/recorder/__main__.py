@@ -81,9 +81,6 @@ def main(argv: list[str] | None = None) -> int:
                 summary.on_estimate(msg)
                 rec.log_estimate(msg.epoch, msg.to_estimate(), latency_s=msg.latency_s,
                                  wall_time=msg.sent)
-                if msg.missing:
-                    rec.log_event(f"epoch {msg.epoch}: {msg.status}, missing "
-                                  f"{', '.join(msg.missing)}", level="WARN", epoch=msg.epoch)
             elif isinstance(msg, messages.CommandMsg):
                 rec.log_command(msg.epoch, msg.to_command(), wall_time=msg.sent)
 
