@@ -86,3 +86,19 @@ def test_cli_reports_a_bad_override(capsys):
     rc = main(["simulate", "example1", "--set", "noise.distribution=cauchy", "--runs", "1"])
     assert rc == 2
     assert "noise.distribution" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["mma-joint", "wmma", "kalman"])
+def test_a_reused_estimator_equals_a_fresh_one(name):
+    """Monte Carlo workers reuse estimators across runs: reset() must forget everything,
+    the solver's internal state included, or results would depend on scheduling."""
+    from toatrack.estimators import for_scenario
+    from toatrack.simulator import resolve_kalman
+
+    sc = resolve_kalman(load_scenario("example1", overrides=["epochs=25"]), [name])
+    fresh = simulate_run(sc, name, seed=1)
+    est = for_scenario(sc, name)
+    simulate_run(sc, name, seed=0, estimator=est)
+    again = simulate_run(sc, name, seed=1, estimator=est)
+    assert np.array_equal(fresh.est_target, again.est_target)
+    assert np.array_equal(fresh.est_mobile("mobile/0"), again.est_mobile("mobile/0"))

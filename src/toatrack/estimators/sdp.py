@@ -46,6 +46,12 @@ Formulation (all choices explicit):
   is not unique and not exactly rotation-equivariant). `tiebreak` > 0 (default 0 = the
   paper) adds per-block eps_e <= eps and minimises eps + tiebreak * sum(eps_e), which picks
   each block's own min-max point inside that set. It did not improve accuracy on Example 1.
+* Every solve starts a fresh Clarabel solver (`warm_start=False`): cvxpy would otherwise
+  update the previous solver's data in place, keeping the equilibration computed for the
+  first problem it saw, and the answer would depend on what was solved before (up to 0.3 m
+  in the joint variants, whose optimum is not unique). Fresh solvers make every epoch a
+  pure function of its inputs: a reused estimator equals a fresh one after `reset()`, and
+  the distributed fusion equals the offline simulator. Cost: about 0.5 ms per solve.
 * A solve whose status is not "optimal" (or that raises) falls back to the prediction
   (status "predicted", reason in `detail`); in the joint variants the emitters are then
   re-solved separately first, so one bad block does not take the others down.
@@ -217,7 +223,7 @@ class _Program:
         try:
             with warnings.catch_warnings():  # "may be inaccurate": handled via the status
                 warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=cp.CLARABEL)
+                self.problem.solve(solver=cp.CLARABEL, warm_start=False)
         except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
             return False, f"solver error: {type(exc).__name__}: {exc}", 0.0
         st = self.problem.solver_stats
