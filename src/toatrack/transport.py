@@ -101,6 +101,8 @@ except OSError:  # not Linux/glibc
     _LIBC = None
 
 
+EXIT_DEADLINE_S = 8.0  # a stopped service that is not gone by then exits hard
+
 def set_pdeathsig(sig: int = signal.SIGTERM) -> None:
     """Ask Linux to send `sig` to this process when its parent dies (prctl PR_SET_PDEATHSIG).
 
@@ -113,9 +115,10 @@ class ParentWatch(threading.Thread):
     """Sets `stop` when the parent process changes (belt and braces for PDEATHSIG, which
     fires when the parent *thread* exits)."""
 
-    def __init__(self, stop: threading.Event):
+    def __init__(self, stop: threading.Event, on_gone: Callable[[], None] | None = None):
         super().__init__(daemon=True, name="parent-watch")
         self.stop = stop
+        self.on_gone = on_gone
         self.parent = os.getppid()
 
     def run(self) -> None:
@@ -125,6 +128,8 @@ class ParentWatch(threading.Thread):
             if os.getppid() != self.parent:
                 log.warning("parent process %d gone: stopping", self.parent)
                 self.stop.set()
+                if self.on_gone is not None:
+                    self.on_gone()
                 return
 
 
@@ -192,8 +197,9 @@ class Service:
         self.session = zenoh.open(zenoh_config(
             mode, getattr(args, "connect", None), getattr(args, "listen", None),
             getattr(args, "config", None), getattr(args, "lease_ms", 3000)))
+        self._exit_timer: threading.Timer | None = None
         self._install_signals()
-        ParentWatch(self.stop).start()
+        ParentWatch(self.stop, self._arm_exit_deadline).start()
 
     # -- lifecycle
     def _install_signals(self) -> None:
@@ -203,6 +209,7 @@ class Service:
         def handler(signum, _frame):
             self.log.info("signal %d: stopping", signum)
             self.stop.set()
+            self._arm_exit_deadline()
             for fn in list(self.on_stop):
                 try:
                     fn()
@@ -211,6 +218,22 @@ class Service:
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
+
+    def _arm_exit_deadline(self) -> None:
+        """A stop must end the process: if the clean path (closing the session, the
+        recording) has not finished EXIT_DEADLINE_S after the request, exit hard. This
+        bounds the life of a child whose runner was killed, whatever it was stuck on."""
+        if self._exit_timer is not None:
+            return
+
+        def force() -> None:
+            self.log.error("still running %.0f s after the stop request: exiting hard",
+                           EXIT_DEADLINE_S)
+            os._exit(1)
+
+        self._exit_timer = threading.Timer(EXIT_DEADLINE_S, force)
+        self._exit_timer.daemon = True
+        self._exit_timer.start()
 
     def running(self, wait: float = 0.0) -> bool:
         if wait > 0:
