@@ -4,7 +4,7 @@ Measures, per real-time factor: fusion latency p50/p99 (an epoch's first TOA sam
 -> its estimate published, from the Estimate messages), achieved epoch throughput, the number
 of processes and their total resident memory (VmRSS, sampled mid-run from /proc).
 
-    /tmp/venv/bin/python benchmarks/distributed.py --speeds 5,20,50 --epochs 100
+    python benchmarks/distributed.py --speeds 5,20,50 --epochs 100
 
 Prints a markdown table. Uses a free loopback port and a temporary output directory.
 """
@@ -42,9 +42,10 @@ def rss_mb(pids: list[int]) -> float:
     return total / 1024.0
 
 
-def one(speed: float, epochs: int, estimator: str, out: Path) -> dict:
+def one(speed: float, epochs: int, estimator: str, out: Path, jitter: str) -> dict:
     r = Runner("example1", run_id=f"bench-{int(speed)}x-{int(time.time())}", out=out,
-               port=free_port(), speed=speed, epochs=epochs, estimator=estimator, log=None)
+               port=free_port(), speed=speed, epochs=epochs, estimator=estimator, log=None,
+               anchor_args=["--jitter", jitter])
     rss: list[float] = []
     try:
         t0 = time.time()
@@ -77,14 +78,18 @@ def main(argv=None) -> int:
     p.add_argument("--speeds", default="5,20,50")
     p.add_argument("--epochs", type=int, default=100)
     p.add_argument("--estimator", default="wmma")
+    p.add_argument("--jitter", default="lognormal", choices=("none", "lognormal", "exponential"),
+                   help="anchors' simulated processing + network delay (none: 0 ms)")
     args = p.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for speed in [float(s) for s in args.speeds.split(",")]:
-            rows.append(one(speed, args.epochs, args.estimator, Path(tmp)))
+            rows.append(one(speed, args.epochs, args.estimator, Path(tmp), args.jitter))
             print(f"  {speed:g}x done", file=sys.stderr)
-    print(f"Example 1, {args.estimator}, {args.epochs} epochs, default anchor delays "
-          "(1 ms + lognormal median 3 ms, sigma 1.2), deadline 40% of an epoch\n")
+    delays = ("default anchor delays (1 ms + lognormal median 3 ms, sigma 1.2)"
+              if args.jitter == "lognormal" else f"anchor delay jitter: {args.jitter}")
+    print(f"Example 1, {args.estimator}, {args.epochs} epochs, {delays}, "
+          "fusion deadline 40% of an epoch\n")
     print("| speed | fusion latency p50 (ms) | p99 (ms) | epochs/s | epochs estimated "
           "| not ok | late TOA | processes | total RSS (MB) | startup (s) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
