@@ -24,7 +24,8 @@ def test_draws_are_pure_functions_of_their_key():
     m.toa(5, "anchor/3", "target/0", X, Y, 0.0)
     assert m.toa(5, "anchor/2", "target/0", X, Y, 0.0) == a
     assert MeasurementModel(1, m.noise, 1.0).toa(5, "anchor/2", "target/0", X, Y, 0.0) == a
-    others = {m.toa(5, "anchor/2", "mobile/0", X, Y, 0.0), m.toa(4, "anchor/2", "target/0", X, Y, 0.0),
+    others = {m.toa(5, "anchor/2", "mobile/0", X, Y, 0.0),
+              m.toa(4, "anchor/2", "target/0", X, Y, 0.0),
               model(seed=2).toa(5, "anchor/2", "target/0", X, Y, 0.0)}
     assert a not in others
 

@@ -326,7 +326,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="INFO", help="services' log level")
     p.add_argument("--quiet", action="store_true", help="do not echo service logs")
     p.add_argument("--grace", type=float, default=5.0, help="SIGTERM -> SIGKILL (s)")
+    p.add_argument("--json", action="store_true",
+                   help="print the whole summary.json instead of the short table")
     return p
+
+
+def _f(x, unit="", digits=3) -> str:
+    if x is None:
+        return "-"
+    return f"{x:.{digits}f}{unit}" if isinstance(x, float) else f"{x}{unit}"
+
+
+def format_summary(summary: dict) -> str:
+    """The summary a person reads at the end of a run (summary.json has everything)."""
+    lines = [
+        f"run {summary.get('run')}  scenario {summary.get('scenario')}  "
+        f"estimator {summary.get('fusion', {}).get('estimator', '?')}",
+        f"  epochs estimated   {summary.get('epochs_estimated')}/{summary.get('epochs')}  "
+        f"statuses {summary.get('status_counts')}",
+        f"  target RMSE        {_f(summary.get('target_rmse_m'), ' m')}",
+        f"  mobile RMSE        {_f(summary.get('mobile_rmse_m'), ' m')}",
+        f"  capture epoch      {_f(summary.get('capture_epoch'))}   final range "
+        f"{_f(summary.get('final_range_m'), ' m', 2)}",
+        f"  solve time         p50 {_f(summary.get('solve_ms_p50'), ' ms', 2)}  "
+        f"p95 {_f(summary.get('solve_ms_p95'), ' ms', 2)}",
+        f"  fusion latency     p50 {_f(summary.get('latency_ms_p50'), ' ms', 1)}  "
+        f"p99 {_f(summary.get('latency_ms_p99'), ' ms', 1)}",
+        "  messages           " + "  ".join(
+            f"{kind}: {c.get('received')} recv / {c.get('late')} late / "
+            f"{c.get('malformed')} malformed"
+            for kind, c in sorted(summary.get("messages", {}).items())),
+    ]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -359,8 +390,9 @@ def main(argv: list[str] | None = None) -> int:
     if summary is None:
         print(f"toatrack launch: no summary in {runner.run_dir}", file=sys.stderr)
         return 1
-    print(json.dumps(summary, indent=2))
-    print(f"recording and summary in {runner.run_dir}", file=sys.stderr)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    print(f"recording and summary in {runner.run_dir} (open with: rerun {summary.get('rrd')})",
+          file=sys.stderr)
     return 0 if completed else 1
 
 

@@ -71,8 +71,11 @@ def test_launch_completes_and_prints_the_summary(tmp_path):
         out, err = proc.communicate(timeout=120)
         pids = child_pids(tmp_path / "cli-ok" / "launch.log")
         assert proc.returncode == 0, err.decode()[-3000:]
-        summary = json.loads(out)
+        summary = json.loads((tmp_path / "cli-ok" / "summary.json").read_text())
         assert summary["epochs_estimated"] >= 12 * 0.95
+        text = out.decode()
+        assert f"epochs estimated   {summary['epochs_estimated']}/12" in text
+        assert "target RMSE" in text and "fusion latency" in text
         assert "epochs estimated" in err.decode()  # the progress line
         verify(tmp_path / "cli-ok" / "cli-ok.rrd")
         log = (tmp_path / "cli-ok" / "launch.log").read_text()

@@ -154,9 +154,8 @@ class FusionCore:
     def warm_up(sc, name: str) -> None:
         """Solve two synthetic epochs (another seed) on a throwaway estimator: the first
         solve of a process imports and compiles (~100 ms), which would make epoch 0's
-        estimate, and so the mobiles' first command, late. Throwaway, because a used
-        estimator's compiled problems keep solver state across reset() (results would then
-        differ from the offline simulator's at solver tolerance)."""
+        estimate, and so the mobiles' first command, late. (A reused estimator would do
+        as well since reset() forgets everything; a throwaway one keeps that obvious.)"""
         from ...estimators import for_scenario
         from ...simulator import simulate_run
 
