@@ -170,6 +170,18 @@ def print_table(summaries: dict, pcrb_m: float | None, runs: int, seed: int) -> 
           + f"   runs: {runs}, seeds {seed}..{seed + runs - 1}")
 
 
+def _write_outputs(args, data: dict, draw) -> None:
+    """--json DATA and --plot (draw(path) renders the figure), creating folders."""
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(data, indent=2))
+        print(f"metrics: {args.json}")
+    if args.plot:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        draw(args.plot)
+        print(f"plot: {args.plot}")
+
+
 # --------------------------------------------------------------------------- commands
 
 
@@ -210,16 +222,12 @@ def cmd_simulate(args) -> int:
         "kalman_process_noise": sc.estimator.kalman_process_noise,
         "estimators": summaries,
     }
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-        print(f"metrics: {args.json}")
-    if args.plot:
+    def draw(path):
         from .plots import simulate_figure
 
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        simulate_figure(args.plot, sc, traces, summaries, curve, args.runs)
-        print(f"plot: {args.plot}")
+        simulate_figure(path, sc, traces, summaries, curve, args.runs)
+
+    _write_outputs(args, result, draw)
     if args.rrd:
         from .recording import RunRecording
         from .simulator import simulate_run
@@ -271,17 +279,13 @@ def cmd_sweep(args) -> int:
         print("  ".join(f"{c:>14s}" for c in cells))
     out = {"scenario": base.name, "param": args.param, "values": values, "runs": args.runs,
            "seed": seed, "target_rmse_m": results, "pcrb_rmse_m": pcrbs, "points": blocks}
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2))
-        print(f"metrics: {args.json}")
-    if args.plot:
+    def draw(path):
         from .plots import sweep_figure
 
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        sweep_figure(args.plot, args.param, values, results, pcrbs,
+        sweep_figure(path, args.param, values, results, pcrbs,
                      f"{base.name}: average target RMSE ({args.runs} runs per point)")
-        print(f"plot: {args.plot}")
+
+    _write_outputs(args, out, draw)
     return 0
 
 
