@@ -102,3 +102,18 @@ def test_a_reused_estimator_equals_a_fresh_one(name):
     again = simulate_run(sc, name, seed=1, estimator=est)
     assert np.array_equal(fresh.est_target, again.est_target)
     assert np.array_equal(fresh.est_mobile("mobile/0"), again.est_mobile("mobile/0"))
+
+
+def test_simulate_rrd_records_every_epoch(tmp_path, capsys):
+    from toatrack.recording import read_entities, verify
+
+    rrd = tmp_path / "run.rrd"
+    rc = main(["simulate", "example3", "--estimators", "mma-joint", "--runs", "1",
+               "--epochs", "8", "--workers", "1", "--rrd", str(rrd)])
+    assert rc == 0
+    verify(rrd)
+    entities = read_entities(rrd)
+    for path in ("world/target/truth", "world/target/estimate", "world/mobile/0/estimate",
+                 "world/mobile/1/truth", "metrics/error/target", "metrics/solve_time/mma-joint"):
+        assert entities[path] == set(range(8)), path
+    assert "world/anchors" in entities
