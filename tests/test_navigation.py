@@ -78,7 +78,7 @@ def test_paper_law_without_range_correction_holds_the_initial_range():
 
 
 @pytest.mark.parametrize("name", ["example1", "example2", "example3"])
-def test_commands_respect_top_speed_and_lead_clamp(name):
+def test_commands_respect_top_speed(name):
     sc = load_scenario(name)
     _, commands = perfect_loop(sc)
     top = {k: m.max_speed for k, m in zip(sc.mobile_ids, sc.mobiles, strict=True)}
@@ -86,6 +86,40 @@ def test_commands_respect_top_speed_and_lead_clamp(name):
         for k, c in cmds.items():
             assert c.speed <= top[k] + 1e-12
             assert c.mode == sc.navigation.mode
+
+
+@pytest.mark.parametrize("delta", ["los-rotation", "heading-relative"])
+def test_heading_never_leads_the_los_by_more_than_the_clamp(delta):
+    """Capture mode, away from the landing step: |psi - sigma| <= max_lead."""
+    sc = load_scenario("example1", overrides=[f"navigation.delta={delta}"])
+    world = World(sc)
+    nav = CubicNavigator.for_scenario(sc)
+    worst = 0.0
+    for j in range(25):  # before capture, so the no-overshoot step never applies
+        y, v = world.target_state(j)
+        z = world.vehicles["mobile/0"].position.copy()
+        cmd = nav.commands(Estimate(j, y, v, {"mobile/0": z}, "truth"))["mobile/0"]
+        sigma = math.atan2(y[1] - z[1], y[0] - z[0])
+        worst = max(worst, abs(wrap_angle(cmd.heading - sigma)))
+        world.advance_mobiles({"mobile/0": cmd.velocity})
+    assert worst <= sc.navigation.max_lead + 1e-9
+    assert worst > 0.05  # the law really leads (not plain pursuit)
+
+
+def test_no_command_from_a_non_finite_estimate():
+    """The Kalman baseline has no position before its first fix: no command, the mobile
+    holds its velocity, nothing turns NaN."""
+    sc = load_scenario("example1")
+    nav = CubicNavigator.for_scenario(sc)
+    nan = np.full(2, np.nan)
+    z = np.array([-16.0, -16.0])
+    assert nav.commands(Estimate(0, nan, nan, {"mobile/0": z}, "kalman")) == {}
+    assert nav.commands(Estimate(0, np.zeros(2), np.zeros(2), {"mobile/0": nan}, "x")) == {}
+    cmd = nav.commands(Estimate(0, np.zeros(2), nan, {"mobile/0": z}, "x"))["mobile/0"]
+    assert np.all(np.isfinite(cmd.velocity))
+    world = World(sc)
+    world.advance_mobiles({})
+    assert np.array_equal(world.vehicles["mobile/0"].position, z)
 
 
 def test_lead_angle_is_cubic_and_clamped():

@@ -81,6 +81,11 @@ def bad(mutate):
         (lambda r: r["navigation"].update(mode="orbit"), "navigation.mode", "one of"),
         (lambda r: r["navigation"].update(delta="x"), "navigation.delta", "one of"),
         (lambda r: r.update(colour="red"), "colour", "unknown"),
+        (lambda r: r["estimator"].update(min_anchors=16), "estimator.min_anchors", "only 15"),
+        (lambda r: r["estimator"].update(linear_box="yes"), "estimator.linear_box",
+         "true or false"),
+        (lambda r: r["target"].update(trajectory="semicircle", center=[-16.0, 1.0]),
+         "target.center", "must differ"),
     ],
 )
 def test_bad_field_is_named(mutate, field, words):

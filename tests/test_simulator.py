@@ -86,6 +86,32 @@ def test_cli_reports_a_bad_override(capsys):
     rc = main(["simulate", "example1", "--set", "noise.distribution=cauchy", "--runs", "1"])
     assert rc == 2
     assert "noise.distribution" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["simulate", "example1", "--runs", "0"])
+
+
+def test_cli_service_list_matches_the_services_package():
+    from toatrack import cli, services
+
+    assert cli.SERVICES == services.SERVICES
+
+
+def test_json_is_valid_even_with_non_finite_numbers():
+    from toatrack.cli import json_safe
+
+    data = json_safe({"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})
+    assert json.loads(json.dumps(data, allow_nan=False)) == {"a": None, "b": [1.0, None],
+                                                             "c": {"d": 2}}
+
+
+def test_summary_counts_non_finite_estimates_instead_of_hiding_them():
+    sc = load_scenario("example1", overrides=["epochs=6"])
+    trace = simulate_run(sc, "mma", seed=0)
+    trace.estimates[2].position = np.full(2, np.nan)
+    block = summarize([trace], sc.navigation.capture_radius)
+    assert block["nonfinite_estimates"] == 1
+    assert block["target_rmse_by_epoch_m"][2] is None
+    assert np.isfinite(block["target_rmse_m"])
 
 
 @pytest.mark.parametrize("name", ["mma-joint", "wmma", "kalman"])

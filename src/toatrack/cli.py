@@ -17,27 +17,33 @@ DEFAULT_ESTIMATORS = "kalman,mma,mma-joint,wmma,wmma-separate"
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in SERVICES:
-        module = importlib.import_module(f"toatrack.services.{argv[0]}.__main__")
-        return int(module.main(argv[1:]) or 0)
-    if argv and argv[0] == "launch":
-        from . import launch
-
-        return int(launch.main(argv[1:]) or 0)
-
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
     from .scenario import ScenarioError
 
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
+        if argv and argv[0] in SERVICES:
+            module = importlib.import_module(f"toatrack.services.{argv[0]}.__main__")
+            return int(module.main(argv[1:]) or 0)
+        if argv and argv[0] == "launch":
+            from . import launch
+
+            return int(launch.main(argv[1:]) or 0)
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
         return int(args.func(args) or 0)
     except ScenarioError as exc:
         print(f"toatrack: bad scenario: {exc}", file=sys.stderr)
         return 2
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,14 +54,17 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("scenario", help="scenario file or bundled name (example1 .. example5)")
         sp.add_argument("--estimators", default=DEFAULT_ESTIMATORS,
                         help=f"comma-separated (default {DEFAULT_ESTIMATORS})")
-        sp.add_argument("--runs", type=int, default=20, help="Monte Carlo runs (default 20)")
+        sp.add_argument("--runs", type=_positive, default=20,
+                        help="Monte Carlo runs (default 20)")
         sp.add_argument("--seed", type=int, default=None,
                         help="first seed; run r uses seed+r (default: the scenario's)")
-        sp.add_argument("--epochs", type=int, default=None, help="override the epoch count")
+        sp.add_argument("--epochs", type=_positive, default=None,
+                        help="override the epoch count")
         sp.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a scenario field, e.g. noise.multipath_db=14")
         sp.add_argument("--workers", type=int, default=None,
-                        help="processes for the Monte Carlo runs (default: all cores)")
+                        help="processes for the Monte Carlo runs (default: all cores, "
+                             "at most 8)")
         sp.add_argument("--json", type=Path, default=None, help="write metrics JSON here")
         sp.add_argument("--plot", type=Path, default=None, help="write a PNG figure here")
 
@@ -113,12 +122,13 @@ def _progress(total: int, desc: str):
 
 def _pcrb(sc, traces=None):
     """(per-epoch bound, scalar) or (None, None) where the bound does not exist."""
+    from .pcrb import rmse_summary
     from .simulator import pcrb_curve
 
     curve = pcrb_curve(sc, traces)
     if curve is None:
         return None, None
-    return curve, float(np.sqrt(np.mean(curve**2)))
+    return curve, rmse_summary(curve)
 
 
 def _add_pcrb(sc, traces, summaries, runs, seed):
@@ -170,11 +180,22 @@ def print_table(summaries: dict, pcrb_m: float | None, runs: int, seed: int) -> 
           + f"   runs: {runs}, seeds {seed}..{seed + runs - 1}")
 
 
+def json_safe(obj):
+    """NaN and infinities become null: the JSON we write is valid JSON."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def _write_outputs(args, data: dict, draw) -> None:
     """--json DATA and --plot (draw(path) renders the figure), creating folders."""
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(data, indent=2))
+        args.json.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False))
         print(f"metrics: {args.json}")
     if args.plot:
         args.plot.parent.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,10 @@ epoch, so it adds these safeguards (each a scenario field, all documented in the
      (g = range_gain; g = 0 is the paper's law exactly). A negative mu means "back off":
      the velocity points along psi + pi;
   5. 3-D: the law acts in the horizontal plane; the vertical channel closes the height
-     difference within the speed budget.
+     difference within the speed budget;
+  6. no estimate, no command: an estimate with a non-finite target or mobile position
+     (e.g. the Kalman baseline before its first fix) yields no command for that mobile,
+     which then holds its last velocity (what a mobile does when a command is late).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import math
 import numpy as np
 
 from .model import Estimate, VelocityCommand
-from .scenario import NavigationSpec
+from .scenario import NavigationSpec, Scenario
 from .world import cap_speed
 
 
@@ -53,14 +56,28 @@ class CubicNavigator:
         self.max_speeds = dict(max_speeds)
         self._sigma_ref: dict[str, float] = {}
 
+    @classmethod
+    def for_scenario(cls, sc: Scenario) -> CubicNavigator:
+        return cls(sc.navigation, sc.epoch_interval,
+                   {k: m.max_speed for k, m in zip(sc.mobile_ids, sc.mobiles, strict=True)})
+
     def reset(self) -> None:
         self._sigma_ref.clear()
 
     def commands(self, estimate: Estimate) -> dict[str, VelocityCommand]:
+        """One command per mobile sensor of the estimate (none where it is not finite)."""
         y = np.asarray(estimate.position, dtype=float)
         v = np.asarray(estimate.velocity, dtype=float)
-        return {k: self.command(k, y, v, np.asarray(z, dtype=float))
-                for k, z in estimate.mobiles.items() if k in self.max_speeds}
+        if not np.all(np.isfinite(y)):
+            return {}
+        if not np.all(np.isfinite(v)):
+            v = np.zeros_like(y)
+        out = {}
+        for k, z in estimate.mobiles.items():
+            z = np.asarray(z, dtype=float)
+            if k in self.max_speeds and np.all(np.isfinite(z)):
+                out[k] = self.command(k, y, v, z)
+        return out
 
     def lead_angle(self, mobile: str, sigma: float, theta: float) -> float:
         """K delta^3, clamped to +-max_lead."""

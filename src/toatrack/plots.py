@@ -47,7 +47,7 @@ def plot_trajectories(ax, sc: Scenario, traces: dict) -> None:
 def plot_rmse_over_epochs(ax, summaries: dict, pcrb: np.ndarray | None, runs: int) -> None:
     """Fig. 4: target RMSE per epoch over the Monte Carlo runs, and the PCRB."""
     for name, block in summaries.items():
-        r = block["target_rmse_by_epoch_m"]
+        r = np.array([np.nan if x is None else x for x in block["target_rmse_by_epoch_m"]])
         ax.semilogy(np.arange(len(r)), r, color=_color(name), label=name)
     if pcrb is not None and np.all(np.isfinite(pcrb)):
         ax.semilogy(np.arange(len(pcrb)), pcrb, "k:", lw=2, label="PCRB")
@@ -73,7 +73,8 @@ def sweep_figure(path: Path, param: str, values: list, results: dict, pcrb: list
     """Fig. 5: average target RMSE against the swept parameter."""
     fig, ax = plt.subplots(figsize=(7, 5))
     for name, rmses in results.items():
-        ax.semilogy(values, rmses, "o-", color=_color(name), label=name)
+        r = [np.nan if x is None else x for x in rmses]
+        ax.semilogy(values, r, "o-", color=_color(name), label=name)
     if pcrb is not None and all(p is not None for p in pcrb):
         ax.semilogy(values, pcrb, "k:", lw=2, label="PCRB")
     ax.set_xlabel(param)

@@ -377,6 +377,9 @@ def parse_scenario(raw: dict, source: str = "") -> Scenario:
         tiebreak=e.number("tiebreak", 0.0, low=0.0),
     )
     e.finish()
+    if estimator.min_anchors > len(anchors):
+        raise e.error("min_anchors", f"is {estimator.min_anchors} but the scenario has only "
+                                     f"{len(anchors)} active anchors")
 
     v = top.table_of("navigation", {})
     navigation = NavigationSpec(
@@ -414,8 +417,9 @@ def _parse_target(t: _Reader, dim: int) -> TargetSpec:
     elif kind == "semicircle":
         spec = TargetSpec(trajectory=kind, start=t.vector("start", dim), speed=speed,
                           heading=0.0, center=t.vector("center", dim))
-        if np.linalg.norm(spec.start - spec.center) <= 0:
-            raise t.error("center", "must differ from start (the radius would be zero)")
+        if np.linalg.norm((spec.start - spec.center)[:2]) <= 0:
+            raise t.error("center", "must differ from start in x or y "
+                                    "(the radius in the horizontal plane would be zero)")
     else:
         spec = TargetSpec(
             trajectory=kind,

@@ -92,8 +92,7 @@ def simulate_run(sc: Scenario, estimator_name: str, seed: int | None = None,
     model = MeasurementModel.from_scenario(sc, seed=seed)
     est = estimator if estimator is not None else for_scenario(sc, estimator_name)
     est.reset()
-    nav = CubicNavigator(sc.navigation, sc.epoch_interval,
-                         {k: m.max_speed for k, m in zip(sc.mobile_ids, sc.mobiles, strict=True)})
+    nav = CubicNavigator.for_scenario(sc)
     anchors = sc.anchor_positions()
     expected = set(anchors) | set(sc.mobile_ids)
     dim = sc.dimension
@@ -111,7 +110,8 @@ def simulate_run(sc: Scenario, estimator_name: str, seed: int | None = None,
         data = model.epoch_data(j, t, anchors, emitters, t_emit, TARGET_ID)
         estimate = est.step(data, controls, expected)
         cmds = nav.commands(estimate)
-        controls = {k: c.velocity for k, c in cmds.items()}
+        # a mobile without a new command holds its last one (as the mobile service does)
+        controls = {**controls, **{k: c.velocity for k, c in cmds.items()}}
 
         trace.truth_target[j] = y
         for k in sc.mobile_ids:
@@ -125,6 +125,7 @@ def simulate_run(sc: Scenario, estimator_name: str, seed: int | None = None,
 
 
 def _record_epoch(rec, j, emitters, y, vy, world, data, estimate, cmds) -> None:
+    """Log one epoch of the offline run with the recorder service's entity layout."""
     rec.log_truth(j, TARGET_ID, y, vy)
     for k, z in emitters.items():
         if k != TARGET_ID:
@@ -192,6 +193,16 @@ def monte_carlo(sc: Scenario, estimators: Sequence[str], runs: int, seed: int,
     return out  # type: ignore[return-value]
 
 
+def _nan_rms_curve(sq: np.ndarray) -> list[float | None]:
+    """Per-epoch RMS over the rows of (rows, E) squared errors, ignoring non-finite
+    entries (counted separately as `nonfinite_estimates`); None where none is finite."""
+    out = []
+    for col in np.asarray(sq, dtype=float).T:
+        ok = col[np.isfinite(col)]
+        out.append(float(np.sqrt(ok.mean())) if ok.size else None)
+    return out
+
+
 def summarize(traces: list[RunTrace], capture_radius: float,
               keep_distance: float | None = None) -> dict:
     """design.md §6 metrics over runs and epochs, plus per-epoch RMSE curves.
@@ -226,9 +237,10 @@ def summarize(traces: list[RunTrace], capture_radius: float,
                          if captures else None),
         "solver_share": float(solver.sum() / solve.sum()) if solve.sum() > 0 else None,
         "status_counts": {s: statuses.count(s) for s in sorted(set(statuses))},
-        "target_rmse_by_epoch_m": np.sqrt(target_sq.mean(axis=0)).tolist(),
-        "mobile_rmse_by_epoch_m": (np.sqrt(mobile_sq.mean(axis=(0, 2))).tolist()
-                                   if mobile_sq.shape[2] else []),
+        "nonfinite_estimates": int(np.sum(~np.isfinite(target_sq))),
+        "target_rmse_by_epoch_m": _nan_rms_curve(target_sq),
+        "mobile_rmse_by_epoch_m": (_nan_rms_curve(mobile_sq.transpose(0, 2, 1).reshape(
+            -1, mobile_sq.shape[1])) if mobile_sq.shape[2] else []),
         "range_by_epoch_m": (np.stack([t.ranges.min(axis=1) for t in traces]).mean(axis=0)
                              .tolist() if mobile_sq.shape[2] else []),
     })

@@ -1,7 +1,10 @@
 """Target trajectories: position and velocity as pure functions of time.
 
 The paper names the shapes (sinusoid, cubic, semicircle) but not their parameters; the
-scenario files carry them. In 3-D the path lies in the horizontal plane through `start`.
+scenario files carry them. In 3-D the path is horizontal: at the height of `start`
+(sinusoid, cubic), of `center` (semicircle), or through the 3-D waypoints as given. The
+semicircle keeps circling after its half turn; a scenario picks speed and epochs so that
+the run covers half a circle.
 """
 
 from __future__ import annotations

@@ -22,6 +22,8 @@ from .trajectories import Trajectory
 def cap_speed(velocity: np.ndarray, max_speed: float) -> np.ndarray:
     """Scale `velocity` down to `max_speed` if it is faster; direction kept."""
     v = np.asarray(velocity, dtype=float)
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"velocity must be finite, got {v}")
     speed = float(np.linalg.norm(v))
     if speed > max_speed > 0.0:
         return v * (max_speed / speed)

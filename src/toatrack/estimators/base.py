@@ -16,8 +16,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model import TARGET_ID, EpochData, Estimate
+from ..model import (
+    STATUS_DEGRADED,
+    STATUS_OK,
+    STATUS_PREDICTED,
+    TARGET_ID,
+    EpochData,
+    Estimate,
+)
 from ..scenario import EstimatorSpec, Scenario
+
+
+def missing_receivers(data: EpochData, expected: Iterable[str] | None) -> list[str]:
+    """Expected receivers with no sample in this epoch, sorted."""
+    if expected is None:
+        return []
+    return sorted(set(expected) - data.receivers())
+
+
+def epoch_status(target_predicted: bool, degraded: bool) -> str:
+    """One status for the epoch: the target's fate first, then anything less than whole
+    (missing receivers, a mobile only predicted, rejected samples, a fallback solve)."""
+    if target_predicted:
+        return STATUS_PREDICTED
+    return STATUS_DEGRADED if degraded else STATUS_OK
 
 
 @dataclass(frozen=True)

@@ -64,16 +64,13 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from ..model import (
-    STATUS_DEGRADED,
-    STATUS_OK,
-    STATUS_PREDICTED,
     TARGET_ID,
     EpochData,
     Estimate,
     ToaSample,
     anchor_id,
 )
-from .base import Estimator, TrackerSetup
+from .base import Estimator, TrackerSetup, epoch_status, missing_receivers
 
 # Log-spaced grid of target process-noise PSDs (m^2/s^3) searched by tune_process_noise:
 # 13 values, 1e-4 .. 10 (ratio 10^(5/12) ~ 2.6 between neighbours).
@@ -375,15 +372,10 @@ class KalmanTracker(Estimator):
             mobiles[k] = (flt.x[:m].copy() if flt.initialised else np.full(m, np.nan))
 
         # ---- status
-        missing = sorted(set(expected) - data.receivers()) if expected is not None else []
-        if not target_ok:
-            status = STATUS_PREDICTED
-            if not tgt.initialised:
-                notes.append("no target fix yet: no state")
-        elif missing or mobile_predicted:
-            status = STATUS_DEGRADED
-        else:
-            status = STATUS_OK
+        missing = missing_receivers(data, expected)
+        if not target_ok and not tgt.initialised:
+            notes.append("no target fix yet: no state")
+        status = epoch_status(not target_ok, bool(missing or mobile_predicted))
         if missing:
             notes.append(f"missing {len(missing)} receiver(s)")
         if tgt.initialised:

@@ -69,13 +69,10 @@ import cvxpy as cp
 import numpy as np
 
 from ..model import (
-    STATUS_DEGRADED,
-    STATUS_OK,
-    STATUS_PREDICTED,
     EpochData,
     Estimate,
 )
-from .base import Estimator, TrackerSetup
+from .base import Estimator, TrackerSetup, epoch_status, missing_receivers
 
 VARIANTS = ("mma", "mma-joint", "wmma", "wmma-separate")
 
@@ -161,7 +158,6 @@ class _Program:
                    + self.bphi)
             cons += [phi <= eps, phi >= -eps]
         self.problem = cp.Problem(cp.Minimize(objective), cons)
-        self._Abuf = np.zeros((cap, k))
 
     def fill(self, blocks: list[_Block], phi: np.ndarray | None, phi_w: np.ndarray | None):
         """Set every Parameter from numpy (no recompilation). phi, phi_w: (n_mob,) scaled
@@ -446,17 +442,11 @@ class SdpTracker(Estimator):
             self._y = y.copy()
         self._last_time = data.time
 
-        missing: list[str] = []
-        if expected is not None:
-            missing = sorted(set(expected) - data.receivers())
-            if missing:
-                notes.append(f"missing receivers: {', '.join(missing)}")
-        if target_predicted:
-            status = STATUS_PREDICTED
-        elif missing or mobile_predicted or failed or bad or fallback:
-            status = STATUS_DEGRADED
-        else:
-            status = STATUS_OK
+        missing = missing_receivers(data, expected)
+        if missing:
+            notes.append(f"missing receivers: {', '.join(missing)}")
+        status = epoch_status(target_predicted,
+                              bool(missing or mobile_predicted or failed or bad or fallback))
         n_toa = sum(counts[e] for e in emitters if e in est) + n_phi_used
         return Estimate(epoch=data.epoch, position=y, velocity=self._v.copy(), mobiles=mob_out,
                         estimator=self.name, status=status, iterations=n_solves, n_toa=n_toa,
