@@ -76,7 +76,7 @@ def sweep_figure(path: Path, param: str, values: list, results: dict, pcrb: list
         r = [np.nan if x is None else x for x in rmses]
         ax.semilogy(values, r, "o-", color=_color(name), label=name)
     if pcrb is not None and all(p is not None for p in pcrb):
-        ax.semilogy(values, pcrb, "k:", lw=2, label="PCRB")
+        ax.semilogy(values, pcrb, "k:", lw=2, label="PCRB (anchors)")
     ax.set_xlabel(param)
     ax.set_ylabel("average target RMSE (m)")
     ax.set_title(title)
