@@ -2,13 +2,23 @@
 # The same process list as `toatrack launch` (src/toatrack/services/topology.py);
 # tests/integration/test_compose.py checks this file is up to date.
 # Example 1. Host networking: every endpoint stays on 127.0.0.1.
-# Usage: docker compose build && RUN_ID=demo SPEED=5 docker compose up
+# Usage:
+#   mkdir -p runs    # before the first run: a missing ./runs is created root-owned
+#   export UID GID=$(id -g)    # the services run as you, so they can write ./runs
+#   docker compose build
+#   RUN_ID=demo SPEED=5 EPOCHS=100 docker compose up --abort-on-container-exit \
+#       --exit-code-from target
+# The target exits after its last epoch (a moment later, so the last estimate is
+# recorded): --abort-on-container-exit then stops the run (the recorder writes
+# runs/$RUN_ID/summary.json and the .rrd on SIGTERM), and --exit-code-from target
+# gives its status: 0 when every epoch was emitted.
 name: toatrack
 x-toatrack: &toatrack
   image: toatrack:latest
   build:
     context: .
     dockerfile: docker/Dockerfile
+  user: "${UID:-1000}:${GID:-1000}"
   network_mode: host
   init: true
   restart: "no"
@@ -23,6 +33,7 @@ services:
     command: ["python", "-m", "toatrack.services.recorder", "-e", "tcp/127.0.0.1:7447", "--scenario", "example1", "--run-id", "${RUN_ID:-compose}", "--speed", "${SPEED:-1}", "--out", "/runs"]
     volumes:
       - ./runs:/runs
+    stop_grace_period: 15s
     depends_on: [router]
   fusion:
     <<: *toatrack

@@ -114,13 +114,39 @@ def test_anchor_sample_is_the_offline_sample(sc):
                                 np.array(em.position), em.t_emit)
 
 
-def test_delay_model_has_a_tail_and_queue_releases_in_order():
-    d = np.array([DelayModel("lognormal", 1.0, 3.0, 1.2, seed=1).draw() for _ in range(1)])
-    assert d[0] >= 0.001
-    draws = DelayModel("lognormal", 1.0, 3.0, 1.2, seed=2)
-    x = np.array([draws.draw() for _ in range(5000)])
-    assert 0.003 < np.median(x) < 0.005 and np.percentile(x, 99.9) > 0.04
+def test_delay_model_distributions_match_their_parameters():
+    from scipy import stats
+
+    n = 20000
+    # lognormal: base 1 ms + 3 ms * exp(1.2 Z): median 4 ms, 99th percentile 1 + 3 e^(1.2 z99)
+    d = DelayModel("lognormal", 1.0, 3.0, 1.2, seed=2)
+    x = np.array([d.draw() for _ in range(n)])
+    assert x.min() >= 0.001
+    assert np.median(x) == pytest.approx(0.004, rel=0.05)
+    q99 = 0.001 + 0.003 * np.exp(1.2 * stats.norm.ppf(0.99))
+    assert np.percentile(x, 99) == pytest.approx(q99, rel=0.15)
+    # exponential: base 1 ms + Exp(mean 3 ms): mean 4 ms, median 1 + 3 ln 2, q99 1 + 3 ln 100
+    d = DelayModel("exponential", 1.0, 3.0, seed=3)
+    x = np.array([d.draw() for _ in range(n)])
+    assert x.min() >= 0.001
+    assert np.mean(x) == pytest.approx(0.004, rel=0.03)
+    assert np.median(x) == pytest.approx(0.001 + 0.003 * np.log(2), rel=0.05)
+    assert np.percentile(x, 99) == pytest.approx(0.001 + 0.003 * np.log(100), rel=0.1)
     assert DelayModel("none", 2.0, seed=0).draw() == pytest.approx(0.002)
+
+
+def test_delay_seed_follows_the_run_seed_and_the_anchor():
+    from toatrack.services.anchor import delay_seed
+
+    def draws(seed, index):
+        d = DelayModel("lognormal", 1.0, 3.0, 1.2, seed=delay_seed(seed, index))
+        return [d.draw() for _ in range(5)]
+
+    assert draws(7, 3) == draws(7, 3)  # reproducible
+    assert draws(7, 3) != draws(8, 3) and draws(7, 3) != draws(7, 4)
+
+
+def test_queue_releases_in_order():
     q = DelayQueue()
     q.push(0.0, "b")
     q.push(-1.0, "a")
@@ -181,3 +207,183 @@ def test_zenoh_config_is_loopback_peer_without_multicast():
         "tcp/127.0.0.1:7447"]
     assert wait_list(None, ["a/0"]) == ["a/0"] and wait_list("", ["a/0"]) == []
     assert wait_list("fusion/0, recorder/0", []) == ["fusion/0", "recorder/0"]
+
+
+# --------------------------------------------------------------------------- hostile epochs
+
+
+def test_assembler_refuses_epochs_far_ahead():
+    asm = EpochAssembler(0.5, ["mobile/0"], anchors=["anchor/0"])
+    # before any sample the window starts at epoch 0: a spoof cannot set next_epoch
+    assert asm.add(200000, s("anchor/0"), 1.0) == "out-of-window"
+    assert asm.add(200000, s("anchor/9"), 1.0) == "out-of-window"
+    assert asm.next_epoch is None and not asm.pending and "anchor/9" not in asm.anchors
+    full_epoch(asm, 0, 2.0, anchors=("anchor/0",))
+    assert [c.epoch for c in asm.due(2.01)] == [0]
+    assert asm.add(1 + asm.window, s("anchor/0"), 3.0) == "accepted"  # at the edge
+    assert asm.add(2 + asm.window, s("anchor/0"), 3.0) == "out-of-window"
+    assert asm.out_of_window == 3
+    # the gap up to the edge closes empty: at most `window` epochs, never 200 000
+    closed = asm.due(3.6)
+    assert len(closed) == asm.window + 1 and closed[-1].epoch == 1 + asm.window
+
+
+class _OkEstimator:
+    """Returns "ok" whatever it gets (the statuses of the real ones are the lead's)."""
+
+    def step(self, data, controls, expected):
+        from toatrack.model import Estimate
+
+        return Estimate(epoch=data.epoch, position=np.zeros(2), velocity=np.zeros(2),
+                        mobiles={"mobile/0": np.zeros(2)}, estimator="stub",
+                        n_toa=len(data.samples), solve_s=0.001)
+
+
+def test_partially_late_epoch_is_degraded_with_the_missing_pairs():
+    asm = EpochAssembler(0.5, ["mobile/0"], anchors=["anchor/0", "anchor/3"])
+    core = FusionCore(_OkEstimator(), 1.0, ["mobile/0"])
+    full_epoch(asm, 0, 1.0, anchors=("anchor/0", "anchor/3"))
+    est = core.estimate(asm.due(1.01)[0])
+    assert est.status == "ok" and est.detail == ""
+    # epoch 1: anchor/3 heard the target, its sample of mobile/0 is late
+    asm.add(1, s("anchor/0"), 2.0)
+    asm.add(1, s("anchor/0", "mobile/0"), 2.0)
+    asm.add(1, s("anchor/3"), 2.0)
+    asm.add(1, s("mobile/0"), 2.0)
+    (c,) = asm.due(2.5)
+    assert c.missing == []  # per receiver, nobody is missing...
+    assert c.missing_pairs == [("anchor/3", "mobile/0")]
+    est = core.estimate(c)
+    assert est.status == "degraded"  # ...but the epoch is not complete
+    assert "late/missing samples: anchor/3<-mobile/0" in est.detail
+
+
+def test_fusion_controls_are_safe_against_concurrent_commands():
+    import threading
+    import time
+
+    core = FusionCore(estimator=None, epoch_interval=1.0, mobiles=["mobile/0"])
+    stop, errors = threading.Event(), []
+
+    def writer():
+        e = 0
+        while not stop.is_set():
+            core.on_command("mobile/0", e % 400, [0.1, 0.0])  # inserts what controls deletes
+            e += 1
+
+    t = threading.Thread(target=writer)
+    t.start()
+    end, j = time.time() + 0.5, 0
+    try:
+        while time.time() < end:
+            try:
+                core.controls(j % 400)
+            except RuntimeError as exc:  # dictionary changed size during iteration
+                errors.append(exc)
+                break
+            j += 1
+    finally:
+        stop.set()
+        t.join()
+    assert not errors
+
+
+def test_mobile_navigator_anchor_and_recorder_refuse_epochs_far_ahead(sc):
+    from toatrack.services.navigator import NavigatorCore
+
+    target = TargetEmitter(sc, "r")
+    node = MobileNode(sc, 0, "r")
+    node.on_target(target.emission(0))
+    far = target.emission(0)
+    far.epoch = 10**6
+    with pytest.raises(messages.InvalidMessage) as exc:
+        node.on_target(far)
+    assert exc.value.reason == "epoch-out-of-window" and node.epoch == 0
+    cmd = messages.CommandMsg("r", 10**6, "mobile/0", [0.0, 0.0], 0.0, 0.0, "capture", 1.0)
+    with pytest.raises(messages.InvalidMessage):
+        node.on_command(cmd)
+    assert node.on_target(target.emission(1)) is not None  # the real run goes on
+
+    anchor = AnchorSensor(sc, 3, "r")
+    with pytest.raises(messages.InvalidMessage):
+        anchor.measure(far)
+    anchor.measure(target.emission(0))
+
+    nav = NavigatorCore(sc, "r")
+    est = messages.EstimateMsg("r", 10**6, "target/0", [0.0, 0.0], [0.0, 0.0],
+                               {"mobile/0": [1.0, 1.0]}, "wmma", 1, 31, [], "ok", 0.0, 0.0)
+    with pytest.raises(messages.InvalidMessage):
+        nav.commands(est)
+    assert nav.last_epoch == -1
+    est.epoch = 0
+    assert nav.commands(est)
+
+    rs = RunSummary("r", ["mobile/0"], capture_radius=0.5)
+    rs.check_epoch(3)
+    with pytest.raises(messages.InvalidMessage):
+        rs.check_epoch(4 + rs.window + 1)
+    rs.check_epoch(4 + rs.window)
+
+
+def test_zenoh_config_keeps_what_the_file_sets(tmp_path):
+    import json
+
+    from toatrack.transport import DEFAULT_LEASE_MS, config_values, zenoh_config
+
+    f = tmp_path / "client.json5"
+    f.write_text("""{
+      // a client of some router
+      mode: "client",
+      connect: { endpoints: ["tcp/127.0.0.1:17999"] },
+      transport: { link: { tx: { lease: 4321 } } },
+    }""")
+    vals = config_values("peer", None, None, f, None)
+    assert "mode" not in vals and "connect/endpoints" not in vals
+    assert "listen/endpoints" not in vals  # a client does not listen
+    assert "transport/link/tx/lease" not in vals
+    assert vals["scouting/multicast/enabled"] is False  # the file left it: our default
+    conf = zenoh_config("peer", None, None, f, None)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:17999"]
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 4321
+    assert json.loads(conf.get_json("connect/retry"))["period_init_ms"] == 50
+    # a flag given explicitly wins over the file
+    conf = zenoh_config("peer", ["tcp/127.0.0.1:18000"], None, f, 999)
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:18000"]
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 999
+    assert json.loads(conf.get_json("mode")) == "client"
+    # no file: every default
+    conf = zenoh_config("peer")
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == DEFAULT_LEASE_MS
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def test_child_whose_runner_is_gone_exits_at_once():
+    import os
+    import subprocess
+    import sys
+
+    code = "from toatrack import transport; transport.adopt_parent(); print('ran on')"
+    env = dict(os.environ, TOATRACK_PARENT_PID="1")  # our parent is not pid 1
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 1 and "ran on" not in p.stdout and "is gone" in p.stderr
+    env["TOATRACK_PARENT_PID"] = str(os.getpid())
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0 and "ran on" in p.stdout
+
+
+def test_bad_scenario_is_one_line_and_status_2(capsys, tmp_path):
+    from toatrack import launch
+    from toatrack.services import load
+    from toatrack.services.fusion.__main__ import build_parser
+
+    args = build_parser().parse_args(["--scenario", "example1", "--set", "noise.nope=1"])
+    with pytest.raises(SystemExit) as exc:
+        load(args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("toatrack fusion: bad scenario: ") and "Traceback" not in err
+    assert launch.main(["no-such-scenario", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.startswith("toatrack launch: bad scenario: ")

@@ -159,3 +159,108 @@ def test_drop_counter_counts_and_logs_once_per_reason(caplog):
     assert snap["toa"] == {"received": 1, "late": 2, "malformed": 6,
                            "reasons": {"not-msgpack": 5, "not-finite": 1}}
     assert snap["cmd"]["malformed"] == 1 and c.malformed_total("toa") == 6
+
+
+@pytest.mark.parametrize("epoch,ok", [(0, True), (m.MAX_EPOCH - 1, True), (m.MAX_EPOCH, False),
+                                      (2**40, False), (2**64 - 1, False), (-1, False)])
+def test_epoch_is_bounded(epoch, ok):
+    payload = _mutate(toa(), epoch=epoch)
+    if ok:
+        assert m.decode(m.TOA, payload, RUN, 2).epoch == epoch
+    else:
+        with pytest.raises(m.InvalidMessage) as exc:
+            m.decode(m.TOA, payload, RUN, 2)
+        assert exc.value.reason == "bad-value"
+
+
+@pytest.mark.parametrize("receiver,pos,dim,reason", [
+    ("anchor/2", None, 2, "bad-value"),  # an anchor must say where it is
+    ("anchor/2", None, None, "bad-value"),
+    ("mobile/0", [1.0, 2.0], 2, "bad-value"),  # a mobile's phi carries no position
+    ("mobile/0", [1.0, 2.0, 3.0], None, "bad-value"),
+    ("anchor/2", [1.0, 2.0, 3.0], 2, "wrong-dimension"),
+])
+def test_receiver_kind_and_position_agree(receiver, pos, dim, reason):
+    payload = _mutate(toa(), receiver=receiver, receiver_position=pos)
+    with pytest.raises(m.InvalidMessage) as exc:
+        m.decode(m.TOA, payload, RUN, dim)
+    assert exc.value.reason == reason
+    # and through the key, as services decode
+    key = m.Keys(RUN).toa(receiver, "target/0")
+    with pytest.raises(m.InvalidMessage):
+        m.decode_sample(key, payload, RUN, dim)
+
+
+def test_out_of_window():
+    assert m.out_of_window(10 + m.EPOCH_WINDOW, 10) is None
+    err = m.out_of_window(11 + m.EPOCH_WINDOW, 10)
+    assert err is not None and err.reason == "epoch-out-of-window"
+    assert m.out_of_window(m.EPOCH_WINDOW, -1) is None  # nothing seen yet: from epoch 0
+    assert m.out_of_window(m.EPOCH_WINDOW + 1, 0) is not None
+    assert m.out_of_window(5, 100) is None  # old epochs are the consumer's business
+
+
+def test_drop_counter_error_logs_once_per_kind_and_exception_type(caplog):
+    c = m.DropCounter(service="recorder/0", logger=logging.getLogger("t2"))
+    with caplog.at_level(logging.WARNING, logger="t2"):
+        for _ in range(4):
+            c.error("toa", "record-error", RuntimeError("sink"), "k")
+        c.error("toa", "record-error", KeyError("x"), "k")
+        c.error("truth", "record-error", RuntimeError("sink"), "k")
+    assert len(caplog.records) == 3 and caplog.records[0].exc_info is not None
+    snap = c.snapshot()
+    assert snap["toa"]["malformed"] == 5 and snap["toa"]["reasons"] == {"record-error": 5}
+    assert snap["truth"]["malformed"] == 1
+
+
+class _Payload:
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Sample:
+    def __init__(self, key: str, data: bytes):
+        self.key_expr = key
+        self.payload = _Payload(data)
+
+
+class _Svc:
+    run = RUN
+
+    def __init__(self):
+        self.log = logging.getLogger("t3")
+        self.counters = m.DropCounter(service="x/0", logger=self.log)
+
+
+def test_receive_counts_by_key_kind_and_handler_errors_once(caplog):
+    from toatrack.transport import receive
+
+    svc = _Svc()
+    k = m.Keys(RUN)
+    cb_all = receive(svc, "*", 2, lambda msg, s: None)
+    cb_all(_Sample(k.toa("anchor/2", "target/0"), b"\xc1 garbage"))
+    cb_all(_Sample(k.cmd("mobile/0"), b"\xc1"))
+    cb_all(_Sample(k.toa("anchor/2", "target/0"), m.encode(toa())))
+    snap = svc.counters.snapshot()
+    assert "*" not in snap
+    assert snap["toa"]["malformed"] == 1 and snap["toa"]["received"] == 1
+    assert snap["cmd"]["malformed"] == 1
+
+    def far(msg, s):
+        raise m.InvalidMessage("epoch-out-of-window")
+
+    def broken(msg, s):
+        raise ZeroDivisionError("bug")
+
+    receive(svc, m.TOA, 2, far)(_Sample(k.toa("anchor/2", "target/0"), m.encode(toa())))
+    cb = receive(svc, m.TOA, 2, broken)
+    with caplog.at_level(logging.WARNING, logger="t3"):
+        for _ in range(5):
+            cb(_Sample(k.toa("anchor/2", "target/0"), m.encode(toa())))
+    assert len([r for r in caplog.records if "handler-error" in r.getMessage()]) == 1
+    snap = svc.counters.snapshot()["toa"]
+    assert snap["reasons"] == {"not-msgpack": 1, "epoch-out-of-window": 1, "handler-error": 5}
+    assert snap["received"] == 1  # dropped messages are not counted received

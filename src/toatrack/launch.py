@@ -4,8 +4,13 @@ Starts the processes of `services.topology.plan` stage by stage (each stage once
 previous one's liveliness tokens are up), shows a live progress line, waits for the
 target's last epoch and the last estimate, then stops everything: SIGTERM, SIGKILL after a
 grace period, the recorder last so its summary and .rrd are complete. Children run in
-their own process group with PR_SET_PDEATHSIG and watch their parent pid, so a killed
-runner leaves no orphan and no bound port.
+their own process group; each sets PR_SET_PDEATHSIG itself, exits at once if its parent is
+not the pid the runner passed in TOATRACK_PARENT_PID, and watches its parent pid, so a
+killed runner leaves no orphan and no bound port.
+
+Exit status 0 when the run completed: the target emitted every epoch, the last epoch's
+estimate was published and at least 95 % of the epochs were estimated; otherwise 1 with
+the reason on stderr (2: bad scenario or flags).
 
     toatrack launch example1 --epochs 40 --speed 10 --port 17447 --out runs
 """
@@ -27,9 +32,13 @@ from typing import TextIO
 import zenoh
 
 from . import messages, transport
-from .scenario import load_scenario
+from .estimators import ESTIMATOR_NAMES
+from .scenario import ScenarioError, load_scenario
 from .services import topology
+from .services.anchor import JITTERS
 
+MIN_ESTIMATED = 0.95  # fraction of the epochs a completed run has estimates for
+RECORDER_GRACE_S = transport.RECORDER_EXIT_DEADLINE_S + 1.0  # SIGTERM -> SIGKILL, recorder
 STOP_ORDER = ("target", "anchor", "mobile", "navigator", "fusion", "recorder", "router")
 
 
@@ -62,7 +71,7 @@ class Runner:
                  epochs: int | None = None, estimator: str = "wmma",
                  deadline_ms: float | None = None, overrides: list[str] | None = None,
                  anchor_args: list[str] | None = None, log: TextIO | None | str = "stderr",
-                 log_level: str = "INFO", grace_s: float = 5.0):
+                 log_level: str = "INFO", grace_s: float = 5.0, own_router: bool = True):
         self.scenario_arg = scenario
         self.sc = load_scenario(scenario, overrides or [])
         self.run_id = run_id or default_run_id()
@@ -85,6 +94,8 @@ class Runner:
                               target_args=["--epochs", str(self.epochs)],
                               recorder_args=["--out", str(self.out.resolve()),
                                              "--epochs", str(self.epochs)])
+        if not own_router:  # another run's router on `port` (runs share it by prefix)
+            specs = [p for p in specs if p.service != "router"]
         self.children = {p.name: Child(p, topology.service_argv(
             p, scenario=scenario, run_id=self.run_id, speed=repr(self.speed),
             router=self.router, overrides=overrides or [])) for p in specs}
@@ -96,6 +107,8 @@ class Runner:
         self.stop = threading.Event()
         self.estimates: dict[int, messages.EstimateMsg] = {}  # as published by fusion
         self.fusion_status: dict = {}
+        self.target_status: dict = {}
+        self.failure = ""  # why wait_done() said the run did not complete
         self._sub = None
 
     # -- output
@@ -119,11 +132,13 @@ class Runner:
 
     def start_child(self, name: str, extra: list[str] | None = None) -> subprocess.Popen:
         c = self.children[name]
-        env = dict(os.environ, TOATRACK_LOG=self.log_level, PYTHONUNBUFFERED="1")
+        # no preexec_fn: this process has threads (pumps, Zenoh), so nothing may run between
+        # fork and exec; the child sets PR_SET_PDEATHSIG itself and checks its parent is us
+        env = dict(os.environ, TOATRACK_LOG=self.log_level, PYTHONUNBUFFERED="1",
+                   **{transport.PARENT_PID_ENV: str(os.getpid())})
         proc = subprocess.Popen(self.command(name) + list(extra or []), stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True,
-                                preexec_fn=transport.set_pdeathsig)
+                                start_new_session=True)
         c.proc = proc
         c.history.append(proc.pid)
         c.pump = threading.Thread(target=self._pump, args=(c, proc), daemon=True)
@@ -155,7 +170,8 @@ class Runner:
                                              self.run_id, self.sc.dimension)
             except messages.InvalidMessage:
                 return
-            self.estimates[msg.epoch] = msg
+            if msg.epoch < self.epochs:  # a spoofed epoch beyond the run is not progress
+                self.estimates[msg.epoch] = msg
 
         self._sub = self.session.declare_subscriber(self.keys.estimate_all(), on_estimate)
 
@@ -184,14 +200,28 @@ class Runner:
             self.stop.wait(0.05)
         return False
 
-    def query_fusion(self) -> dict:
+    def _query(self, service: str) -> dict | None:
         try:
-            for rep in self.session.get(self.keys.health("fusion", "0"), timeout=0.3):
+            for rep in self.session.get(self.keys.health(service, "0"), timeout=0.3):
                 if rep.ok is not None:
-                    self.fusion_status = messages.unpack(rep.ok.payload.to_bytes())
+                    return messages.unpack(rep.ok.payload.to_bytes())
         except Exception:
             pass
+        return None
+
+    def query_fusion(self) -> dict:
+        self.fusion_status = self._query("fusion") or self.fusion_status
         return self.fusion_status
+
+    def target_finished(self) -> bool:
+        """The target emitted every epoch: it exited 0, or it is lingering in state done."""
+        proc = self.children["target"].proc
+        if proc is None:
+            return False
+        if proc.poll() is not None:
+            return proc.returncode == 0
+        self.target_status = self._query("target") or self.target_status
+        return self.target_status.get("state") == "done"
 
     # -- the run
     def start(self, ready_timeout: float = 60.0) -> bool:
@@ -215,7 +245,9 @@ class Runner:
                 f"late samples {st.get('late', 0)}")
 
     def wait_done(self, progress: TextIO | None = None, timeout: float | None = None) -> bool:
-        """Until the target has emitted every epoch and the last estimate is in."""
+        """Until the target has emitted every epoch and the last estimate is in (or that
+        cannot happen any more). True when the run completed (see the module doc);
+        otherwise `failure` says why."""
         wall = self.epochs * self.sc.epoch_interval / self.speed
         deadline = time.time() + (timeout if timeout is not None else wall * 2 + 30)
         tty = progress is not None and progress.isatty()
@@ -238,8 +270,29 @@ class Runner:
                 break  # the last epochs will not come
         if tty:
             progress.write("\n")
-        ok = self.children["target"].proc.poll() == 0 or self.epochs - 1 in self.estimates
-        return ok and not self.stop.is_set()
+        self.failure = self.incomplete()
+        return not self.failure
+
+    def incomplete(self) -> str:
+        """"" when the run completed, else the reason (one line)."""
+        if self.stop.is_set():
+            return "stopped before the run completed"
+        n = len([j for j in self.estimates if 0 <= j < self.epochs])
+        finished = self.target_finished()
+        end = time.time() + 1.0  # its "done" may trail its last emission by a moment
+        while not finished and self.alive("target") and time.time() < end:
+            time.sleep(0.1)
+            finished = self.target_finished()
+        if not finished:
+            proc = self.children["target"].proc
+            return (f"the target did not emit all {self.epochs} epochs (exit status "
+                    f"{None if proc is None else proc.poll()})")
+        if self.epochs - 1 not in self.estimates:
+            return f"no estimate of the last epoch ({self.epochs - 1}) was published"
+        if n < MIN_ESTIMATED * self.epochs:
+            return (f"only {n} of {self.epochs} epochs estimated "
+                    f"(< {MIN_ESTIMATED:.0%})")
+        return ""
 
     def _terminate(self, children: list[Child], grace: float | None = None) -> None:
         grace = self.grace if grace is None else grace
@@ -275,7 +328,8 @@ class Runner:
         # producers first, together; then the recorder (drains, writes), then the router
         producers = [c for s in STOP_ORDER[:5] for c in groups.get(s, [])]
         self._terminate(producers)
-        self._terminate(groups.get("recorder", []), grace=max(self.grace, 15.0))
+        # the recorder's own exit deadline (RECORDER_EXIT_DEADLINE_S) comes before SIGKILL
+        self._terminate(groups.get("recorder", []), grace=max(self.grace, RECORDER_GRACE_S))
         if self.session is not None:
             try:
                 self.session.close()
@@ -312,13 +366,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=None, help="default: the scenario's")
     p.add_argument("--run-id", default=None, help="default: run-<timestamp>")
     p.add_argument("--out", type=Path, default=Path("runs"))
-    p.add_argument("--estimator", default="wmma")
+    p.add_argument("--estimator", default="wmma", choices=ESTIMATOR_NAMES)
     p.add_argument("--speed", type=float, default=5.0, help="real-time factor (1 = real time)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
     p.add_argument("--deadline-ms", type=float, default=None,
                    help="fusion deadline after an epoch's first sample (default 40%% of an "
                         "epoch's wall time)")
-    p.add_argument("--jitter", choices=("none", "lognormal", "exponential"), default=None,
+    p.add_argument("--jitter", choices=JITTERS, default=None,
                    help="anchors' delay distribution (default lognormal)")
     p.add_argument("--jitter-ms", type=float, default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -368,11 +422,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.jitter_ms is not None:
         anchor_args += ["--jitter-ms", str(args.jitter_ms)]
     transport.setup_logging("WARNING")
-    runner = Runner(args.scenario, run_id=args.run_id, out=args.out, port=args.port,
-                    speed=args.speed, epochs=args.epochs, estimator=args.estimator,
-                    deadline_ms=args.deadline_ms, overrides=args.overrides,
-                    anchor_args=anchor_args, log=None if args.quiet else sys.stderr,
-                    log_level=args.log_level, grace_s=args.grace)
+    try:
+        runner = Runner(args.scenario, run_id=args.run_id, out=args.out, port=args.port,
+                        speed=args.speed, epochs=args.epochs, estimator=args.estimator,
+                        deadline_ms=args.deadline_ms, overrides=args.overrides,
+                        anchor_args=anchor_args, log=None if args.quiet else sys.stderr,
+                        log_level=args.log_level, grace_s=args.grace)
+    except ScenarioError as exc:
+        print(f"toatrack launch: bad scenario: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # e.g. a run id with other characters
+        print(f"toatrack launch: {exc}", file=sys.stderr)
+        return 2
 
     def on_signal(signum, _frame):
         runner.say("launch", f"signal {signum}: stopping the run")
@@ -384,16 +445,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if runner.start():
             completed = runner.wait_done(progress=sys.stderr)
+        else:
+            runner.failure = runner.failure or "the services did not all start"
     finally:
         runner.shutdown()
     summary = runner.summary()
     if summary is None:
-        print(f"toatrack launch: no summary in {runner.run_dir}", file=sys.stderr)
+        why = "" if completed else f" (run incomplete: {runner.failure or 'unknown reason'})"
+        print(f"toatrack launch: no summary in {runner.run_dir}{why}", file=sys.stderr)
         return 1
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     print(f"recording and summary in {runner.run_dir} (open with: rerun {summary.get('rrd')})",
           file=sys.stderr)
-    return 0 if completed else 1
+    if not completed:
+        print(f"toatrack launch: run incomplete: {runner.failure or 'unknown reason'}",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":

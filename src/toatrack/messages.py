@@ -28,6 +28,11 @@ PREFIX = "toatrack"
 RUN_ID_RE = re.compile(r"^[A-Za-z0-9-]{1,64}$")
 STATUSES = (model.STATUS_OK, model.STATUS_DEGRADED, model.STATUS_PREDICTED)
 MODES = ("capture", "keep-distance")
+MAX_EPOCH = 2**31  # epochs on the wire are 0 <= epoch < MAX_EPOCH
+# a consumer drops (reason "epoch-out-of-window") a message more than this many epochs
+# ahead of the one it expects next: one spoofed epoch must not make it loop, or close
+# (and estimate) thousands of empty epochs
+EPOCH_WINDOW = 64
 
 # message kinds (also the key "kind" used in summary.json `messages`)
 EMISSION = "truth"
@@ -378,9 +383,32 @@ def decode(kind: str, payload: bytes, run: str | None = None,
         values[name] = _check(tag, name, d[name], dim) if name in d else default
     if run is not None and values["run"] != run:
         raise InvalidMessage("wrong-run", repr(values["run"])[:40])
-    if values["epoch"] < 0:
-        raise InvalidMessage("bad-value", "epoch < 0")
+    if not 0 <= values["epoch"] < MAX_EPOCH:
+        raise InvalidMessage("bad-value", f"epoch not in 0..{MAX_EPOCH - 1}")
+    if kind == TOA:
+        _check_receiver_position(values["receiver"], values["receiver_position"], dim)
     return _CLASSES[kind](**values)
+
+
+def _check_receiver_position(receiver: str, pos: list[float] | None, dim: int | None) -> None:
+    """An anchor reports its known position (of the run's dimension); a mobile's phi
+    carries none (design.md §3)."""
+    if receiver.startswith("anchor/"):
+        if pos is None:
+            raise InvalidMessage("bad-value", f"{receiver} sent no receiver_position")
+        if dim is not None and len(pos) != dim:  # _check_vec has caught this already
+            raise InvalidMessage("wrong-dimension", "receiver_position")
+    elif pos is not None:
+        raise InvalidMessage("bad-value", f"{receiver} must send receiver_position null")
+
+
+def out_of_window(epoch: int, expected: int, window: int = EPOCH_WINDOW) -> InvalidMessage | None:
+    """The error to drop a message with if `epoch` is more than `window` epochs ahead of
+    `expected` (the next epoch the consumer expects; 0 before it has seen any)."""
+    if epoch > max(expected, 0) + window:
+        return InvalidMessage("epoch-out-of-window",
+                              f"epoch {epoch} is more than {window} ahead of {expected}")
+    return None
 
 
 def decode_sample(key: str, payload: bytes, run: str, dim: int | None = None) -> Message:
@@ -440,6 +468,22 @@ class DropCounter:
         if first:
             self.logger.warning("%sdropped %s message on %s: %s (logged once per reason)",
                                 f"{self.service}: " if self.service else "", kind, key, err)
+        return first
+
+    def error(self, kind: str, reason: str, exc: BaseException, key: str = "") -> bool:
+        """Count a message that could not be handled (`reason` e.g. "handler-error",
+        "record-error") as dropped; log it with its traceback once per (kind, exception
+        type). True the first time."""
+        with self._lock:
+            per = self.malformed.setdefault(kind, {})
+            per[reason] = per.get(reason, 0) + 1
+            tag = (kind, reason, type(exc).__name__)
+            first = tag not in self._logged
+            self._logged.add(tag)
+        if first:
+            self.logger.error("%s%s: %s message on %s dropped: %r (logged once per kind and "
+                              "exception type)", f"{self.service}: " if self.service else "",
+                              reason, kind, key, exc, exc_info=exc)
         return first
 
     def malformed_total(self, kind: str) -> int:

@@ -29,6 +29,8 @@ from . import messages
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+DEFAULT_LEASE_MS = 3000
+PARENT_PID_ENV = "TOATRACK_PARENT_PID"  # set by the runner: the pid a child must have as parent
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 log = logging.getLogger("toatrack.transport")
@@ -46,9 +48,11 @@ def add_zenoh_args(p: argparse.ArgumentParser, *, router: bool = False) -> None:
                    help="endpoint to listen on (default "
                    f"{DEFAULT_ROUTER if router else DEFAULT_LISTEN})")
     p.add_argument("-c", "--config", type=Path, default=None,
-                   help="a Zenoh JSON5 config file (flags override its endpoints)")
-    p.add_argument("--lease-ms", type=int, default=3000,
-                   help="link lease: how fast a hung peer's liveliness token vanishes")
+                   help="a Zenoh JSON5 config file: what it sets is kept, except what a "
+                        "flag given here sets")
+    p.add_argument("--lease-ms", type=int, default=None,
+                   help=f"link lease: how fast a hung peer's liveliness token vanishes "
+                        f"(default {DEFAULT_LEASE_MS})")
     p.add_argument("--log-level", default=os.environ.get("TOATRACK_LOG", "INFO"))
 
 
@@ -65,24 +69,63 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-timeout", type=float, default=30.0)
 
 
+# the keys zenoh_config sets (when neither a flag nor the config file does)
+CONFIG_KEYS = ("mode", "connect/endpoints", "listen/endpoints", "connect/retry",
+               "scouting/multicast/enabled", "scouting/gossip/enabled",
+               "transport/link/tx/lease")
+
+
+def config_values(mode: str = "peer", connect: Iterable[str] | None = None,
+                  listen: Iterable[str] | None = None, config_file: Path | None = None,
+                  lease_ms: int | None = None) -> dict:
+    """What zenoh_config inserts, {key: value}: a flag given (not None) always wins; a key
+    the config file sets is kept (absent here); every other key gets our default (peer or
+    the service's mode, own loopback listener, router connection, no multicast, gossip
+    on, fast connect retries, short lease).
+
+    "The file sets a key" is read as "its value differs from zenoh's default", since
+    zenoh-python parses the JSON5 and keeps no trace of what was written: a file that
+    spells out a zenoh default (e.g. `connect: {endpoints: []}`) gets ours instead."""
+    from_file: set[str] = set()
+    file_mode = None
+    if config_file is not None:
+        conf, base = zenoh.Config.from_file(str(config_file)), zenoh.Config()
+        from_file = {k for k in CONFIG_KEYS if conf.get_json(k) != base.get_json(k)}
+        if "mode" in from_file:
+            file_mode = json.loads(conf.get_json("mode"))
+    eff_mode = file_mode or mode
+    out: dict = {}
+    if "mode" not in from_file:
+        out["mode"] = mode
+    if connect is not None:
+        out["connect/endpoints"] = list(connect)
+    elif "connect/endpoints" not in from_file:
+        out["connect/endpoints"] = [] if eff_mode == "router" else [DEFAULT_ROUTER]
+    if listen is not None:
+        out["listen/endpoints"] = list(listen)
+    elif "listen/endpoints" not in from_file and eff_mode != "client":
+        out["listen/endpoints"] = [DEFAULT_ROUTER if eff_mode == "router" else DEFAULT_LISTEN]
+    if "connect/retry" not in from_file:
+        out["connect/retry"] = {"period_init_ms": 50, "period_max_ms": 1000,
+                                "period_increase_factor": 2}
+    if "scouting/multicast/enabled" not in from_file:
+        out["scouting/multicast/enabled"] = False
+    if "scouting/gossip/enabled" not in from_file:
+        out["scouting/gossip/enabled"] = True
+    if lease_ms is not None:
+        out["transport/link/tx/lease"] = int(lease_ms)
+    elif "transport/link/tx/lease" not in from_file:
+        out["transport/link/tx/lease"] = DEFAULT_LEASE_MS
+    return out
+
+
 def zenoh_config(mode: str = "peer", connect: Iterable[str] | None = None,
                  listen: Iterable[str] | None = None, config_file: Path | None = None,
-                 lease_ms: int = 3000) -> zenoh.Config:
-    """Peer (or router) config: own loopback listener, router connection, no multicast,
-    gossip on, fast connect retries, short lease."""
+                 lease_ms: int | None = None) -> zenoh.Config:
+    """The session config: the file (if any) with `config_values` inserted."""
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    if connect is None:
-        connect = [] if mode == "router" else [DEFAULT_ROUTER]
-    if listen is None:
-        listen = [DEFAULT_ROUTER if mode == "router" else DEFAULT_LISTEN]
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/retry", json.dumps(
-        {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "true")
-    conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    for key, value in config_values(mode, connect, listen, config_file, lease_ms).items():
+        conf.insert_json5(key, json.dumps(value))
     return conf
 
 
@@ -95,41 +138,70 @@ def setup_logging(level: str = "INFO") -> None:
 # --------------------------------------------------------------------------- process
 
 
-try:  # loaded once here: dlopen in a forked child (preexec_fn) could deadlock
+try:
     _LIBC = ctypes.CDLL(None, use_errno=True)
 except OSError:  # not Linux/glibc
     _LIBC = None
 
 
-EXIT_DEADLINE_S = 8.0  # a stopped service that is not gone by then exits hard
+# A stopped service that is not gone by then exits hard. The recorder gets longer: closing
+# its recording may wait up to 10 s for the file sink (recording.RunRecording.close); the
+# runner gives it RECORDER_EXIT_DEADLINE_S + 1 s before SIGKILL (launch.Runner.shutdown).
+EXIT_DEADLINE_S = 8.0
+RECORDER_EXIT_DEADLINE_S = 14.0
+
 
 def set_pdeathsig(sig: int = signal.SIGTERM) -> None:
     """Ask Linux to send `sig` to this process when its parent dies (prctl PR_SET_PDEATHSIG).
 
-    Used as the runner's preexec_fn so a killed runner leaves no orphans."""
+    Called by each service itself (Service.__init__), not as a preexec_fn: the runner has
+    threads, and running Python between fork and exec in a threaded parent can deadlock."""
     if _LIBC is not None:
         _LIBC.prctl(1, int(sig), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+
+
+def adopt_parent() -> int | None:
+    """Die with the runner: set PR_SET_PDEATHSIG, then close the race where the runner died
+    before that call. The runner puts its pid in TOATRACK_PARENT_PID; if our parent is
+    not that pid any more, exit at once (status 1). Returns the expected parent pid (None:
+    not started by the runner). Idempotent."""
+    set_pdeathsig()
+    want = os.environ.get(PARENT_PID_ENV)
+    if not want:
+        return None
+    try:
+        parent = int(want)
+    except ValueError:
+        return None
+    if os.getppid() != parent:
+        sys.stderr.write(f"toatrack: parent process {parent} is gone: exiting\n")
+        sys.stderr.flush()
+        raise SystemExit(1)
+    return parent
 
 
 class ParentWatch(threading.Thread):
     """Sets `stop` when the parent process changes (belt and braces for PDEATHSIG, which
     fires when the parent *thread* exits)."""
 
-    def __init__(self, stop: threading.Event, on_gone: Callable[[], None] | None = None):
+    def __init__(self, stop: threading.Event, on_gone: Callable[[], None] | None = None,
+                 parent: int | None = None):
         super().__init__(daemon=True, name="parent-watch")
         self.stop = stop
         self.on_gone = on_gone
-        self.parent = os.getppid()
+        self.parent = os.getppid() if parent is None else parent
 
     def run(self) -> None:
         if self.parent == 1:
             return
-        while not self.stop.wait(0.5):
+        while True:
             if os.getppid() != self.parent:
                 log.warning("parent process %d gone: stopping", self.parent)
                 self.stop.set()
                 if self.on_gone is not None:
                     self.on_gone()
+                return
+            if self.stop.wait(0.5):
                 return
 
 
@@ -179,8 +251,11 @@ class Service:
     """
 
     def __init__(self, name: str, ident: str | int, args: argparse.Namespace,
-                 mode: str = "peer", run: str | None = None):
+                 mode: str = "peer", run: str | None = None,
+                 exit_deadline_s: float = EXIT_DEADLINE_S):
+        parent = adopt_parent()
         self.name = name
+        self.exit_deadline_s = float(exit_deadline_s)
         self.ident = str(ident)
         self.args = args
         self.run = run if run is not None else getattr(args, "run_id", "default")
@@ -199,7 +274,7 @@ class Service:
             getattr(args, "config", None), getattr(args, "lease_ms", 3000)))
         self._exit_timer: threading.Timer | None = None
         self._install_signals()
-        ParentWatch(self.stop, self._arm_exit_deadline).start()
+        ParentWatch(self.stop, self._arm_exit_deadline, parent).start()
 
     # -- lifecycle
     def _install_signals(self) -> None:
@@ -221,17 +296,17 @@ class Service:
 
     def _arm_exit_deadline(self) -> None:
         """A stop must end the process: if the clean path (closing the session, the
-        recording) has not finished EXIT_DEADLINE_S after the request, exit hard. This
+        recording) has not finished `exit_deadline_s` after the request, exit hard. This
         bounds the life of a child whose runner was killed, whatever it was stuck on."""
         if self._exit_timer is not None:
             return
 
         def force() -> None:
             self.log.error("still running %.0f s after the stop request: exiting hard",
-                           EXIT_DEADLINE_S)
+                           self.exit_deadline_s)
             os._exit(1)
 
-        self._exit_timer = threading.Timer(EXIT_DEADLINE_S, force)
+        self._exit_timer = threading.Timer(self.exit_deadline_s, force)
         self._exit_timer.daemon = True
         self._exit_timer.start()
 
@@ -337,22 +412,33 @@ def wait_list(arg: str | None, default: Iterable[str]) -> list[str]:
 def receive(svc: Service, kind: str, dim: int | None,
             handler: Callable[[messages.Message, zenoh.Sample], None]) -> Callable:
     """A subscriber callback that decodes and validates, counts what it drops, and keeps
-    any exception in `handler` from killing the Zenoh thread."""
+    any exception in `handler` from killing the Zenoh thread.
+
+    A handler drops a message by raising messages.InvalidMessage (e.g. "epoch-out-of-window"):
+    counted like a malformed one. Any other exception is counted ("handler-error") and logged
+    with its traceback once per (kind, exception type). `kind` "*" (a subscriber on every
+    key): each message is counted under the kind its key names.
+    """
 
     def callback(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        k = messages.kind_of_key(key) if kind == "*" else kind
         try:
             msg = messages.decode_sample(key, sample.payload.to_bytes(), svc.run, dim)
         except messages.InvalidMessage as err:
-            svc.counters.drop(messages.kind_of_key(key) if kind == "*" else kind, err, key)
+            svc.counters.drop(k, err, key)
             return
         except Exception as err:  # never let a payload crash the service
-            svc.counters.drop(kind, messages.InvalidMessage("undecodable", repr(err)), key)
+            svc.counters.drop(k, messages.InvalidMessage("undecodable", repr(err)), key)
             return
-        svc.counters.ok(msg.kind)
         try:
             handler(msg, sample)
-        except Exception:
-            svc.log.exception("handling %s failed", key)
+        except messages.InvalidMessage as err:
+            svc.counters.drop(msg.kind, err, key)
+            return
+        except Exception as exc:
+            svc.counters.error(msg.kind, "handler-error", exc, key)
+            return
+        svc.counters.ok(msg.kind)
 
     return callback

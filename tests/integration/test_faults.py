@@ -75,12 +75,47 @@ def garbage(run: str, kind: str) -> list[bytes]:
             msgpack.packb({k: v for k, v in base.items() if k != "epoch"})]
 
 
+FAR = 10**6  # a valid epoch, far beyond any consumer's window
+
+
+def hostile(run: str) -> list[tuple[str, str, bytes]]:
+    """Well-formed messages no service may act on: (kind, key, payload)."""
+    keys = messages.Keys(run)
+
+    def toa(epoch, receiver="anchor/1", pos=(1.0, 2.0)):
+        return messages.encode(messages.Toa(run, epoch, receiver, "target/0", 3.0,
+                                            None if pos is None else list(pos), 1.0))
+
+    at_anchor = keys.toa("anchor/1", "target/0")
+    return [
+        ("toa", at_anchor, toa(2**40)),  # beyond the wire's bound: bad-value
+        ("toa", at_anchor, toa(2**64 - 1)),
+        ("toa", at_anchor, toa(FAR)),  # valid but far ahead: epoch-out-of-window
+        ("toa", keys.toa("mobile/0", "target/0"), toa(5, "mobile/0")),  # phi with a position
+        ("toa", at_anchor, toa(5, pos=None)),  # an anchor without its position
+        ("truth", keys.truth("target/0"), messages.encode(messages.Emission(
+            run, FAR, "target/0", float(FAR), [1.0, 2.0], [0.0, 0.0], 1.0))),
+        ("estimate", keys.estimate(), messages.encode(messages.EstimateMsg(
+            run, FAR, "target/0", [1.0, 2.0], [0.0, 0.0], {"mobile/0": [0.0, 0.0]}, "wmma",
+            1, 31, [], "ok", 0.0, 0.0, 1.0))),
+        ("cmd", keys.cmd("mobile/0"), messages.encode(messages.CommandMsg(
+            run, FAR, "mobile/0", [0.1, 0.1], 0.14, 0.78, "capture", 3.0, 1.0))),
+    ]
+
+
+def query(s, key) -> dict:
+    for rep in s.get(key, timeout=2.0):
+        if rep.ok is not None:
+            return messages.unpack(rep.ok.payload.to_bytes())
+    return {}
+
+
 def test_malformed_traffic_is_counted_and_dropped(make_runner):
     r = make_runner(scenario="example1", run_id="garbage", speed=5.0, epochs=30,
                     estimator="wmma")
     assert r.start(), log_of(r)
     keys = messages.Keys(r.run_id)
-    sent = {"toa": 0, "cmd": 0}
+    sent = {"toa": 0, "cmd": 0, "truth": 0, "estimate": 0}
     conf = transport.zenoh_config("peer", [r.router], [transport.DEFAULT_LISTEN])
     with zenoh.open(conf) as s:
         time.sleep(0.5)  # links to the other peers
@@ -91,25 +126,42 @@ def test_malformed_traffic_is_counted_and_dropped(make_runner):
             for payload in garbage(r.run_id, "cmd"):
                 s.put(keys.cmd("mobile/0"), payload)
                 sent["cmd"] += 1
+            for kind, key, payload in hostile(r.run_id):
+                s.put(key, payload)
+                sent[kind] += 1
             time.sleep(0.5)
-        health = {}
-        for rep in s.get(keys.health("fusion", "0"), timeout=2.0):
-            if rep.ok is not None:
-                health = messages.unpack(rep.ok.payload.to_bytes())
+        health = {name: query(s, keys.health(name, ident)) for name, ident in
+                  (("fusion", 0), ("mobile", 0), ("navigator", 0), ("anchor", 1))}
     assert r.wait_done(), log_of(r)
     alive = {n: r.alive(n) for n in r.children}
     r.shutdown()
-    assert all(alive.values()), alive
-    assert len(r.estimates) >= 0.95 * 30
+    assert all(alive.values()), alive  # no service died
+    assert len(r.estimates) >= 0.95 * 30 and 29 in r.estimates  # estimates went on
     summary = json.loads((r.run_dir / "summary.json").read_text())
+    assert "*" not in summary["messages"]
     for kind in ("toa", "cmd"):
         m = summary["messages"][kind]
-        assert m["malformed"] == sent[kind], m
         for reason in ("not-msgpack", "not-a-map", "wrong-type", "not-finite",
                        "unknown-version", "wrong-dimension", "wrong-run", "missing-field"):
             assert m["reasons"].get(reason, 0) > 0, (kind, reason, m)
-    assert health["messages"]["toa"]["malformed"] > 0  # fusion counted them too
-    assert health["messages"]["cmd"]["malformed"] > 0
+    for kind, n in sent.items():  # the recorder dropped every one of them, and only them
+        m = summary["messages"][kind]
+        assert m["malformed"] == n, (kind, m)
+        assert m["reasons"].get("epoch-out-of-window") == 5, (kind, m)
+    assert summary["messages"]["toa"]["reasons"]["bad-value"] == 4 * 5
+    # fusion's estimates only, not the spoof
+    assert summary["messages"]["estimate"]["received"] == summary["epochs_estimated"] <= 30
+    # each consumer dropped and counted what it gets
+    fusion = health["fusion"]["messages"]
+    assert fusion["toa"]["malformed"] > 0 and fusion["cmd"]["malformed"] > 0
+    assert fusion["toa"]["reasons"]["epoch-out-of-window"] == 5
+    assert fusion["toa"]["reasons"]["bad-value"] == 4 * 5
+    assert fusion["cmd"]["reasons"]["epoch-out-of-window"] == 5
+    mobile = health["mobile"]["messages"]
+    assert mobile["truth"]["reasons"]["epoch-out-of-window"] == 5
+    assert mobile["cmd"]["reasons"]["epoch-out-of-window"] == 5
+    assert health["navigator"]["messages"]["estimate"]["reasons"]["epoch-out-of-window"] == 5
+    assert health["anchor"]["messages"]["truth"]["reasons"]["epoch-out-of-window"] == 5
     # one log line per (kind, reason) and service, not one per message
     log = log_of(r)
     assert log.count("dropped toa message") <= 8 * 16

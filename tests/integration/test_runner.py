@@ -95,8 +95,9 @@ def test_sigterm_to_the_runner_leaves_a_complete_recording(tmp_path):
         time.sleep(2.0)
         pids = child_pids(log)
         proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=60)
+        _out, err = proc.communicate(timeout=60)
         assert proc.returncode == 1  # stopped before the run completed
+        assert "run incomplete: stopped" in err.decode()
         summary = json.loads((tmp_path / "cli-term" / "summary.json").read_text())
         assert 3 <= summary["epochs_estimated"] < 200
         verify(tmp_path / "cli-term" / "cli-term.rrd")
@@ -124,3 +125,35 @@ def test_sigkill_to_the_runner_leaves_no_orphan(tmp_path):
         verify(tmp_path / "cli-kill" / "cli-kill.rrd")
     finally:
         reap(proc, pids, port)
+
+
+class _Proc:
+    def __init__(self, rc):
+        self.rc, self.pid, self.returncode = rc, 0, rc
+
+    def poll(self):
+        return self.rc
+
+
+def test_completion_needs_all_epochs_the_last_estimate_and_95_percent(tmp_path):
+    from toatrack.launch import Runner
+
+    r = Runner("example1", run_id="done-rule", out=tmp_path, epochs=40, log=None)
+    try:
+        r.children["target"].proc = _Proc(0)
+        r.estimates = {j: None for j in range(40)}
+        assert r.incomplete() == ""
+        r.estimates = {j: None for j in range(1, 40)}  # 39/40 = 97.5 %: still fine
+        assert r.incomplete() == ""
+        del r.estimates[39]
+        assert "last epoch" in r.incomplete()
+        r.estimates = {j: None for j in range(37, 40)}  # the last one, but 3/40
+        assert "only 3 of 40" in r.incomplete()
+        r.estimates = {j: None for j in range(40)}
+        r.children["target"].proc = _Proc(1)  # stopped early / never started its clock
+        assert "did not emit" in r.incomplete()
+        r.children["target"].proc = _Proc(0)
+        r.stop.set()
+        assert "stopped" in r.incomplete()
+    finally:
+        r._log_file.close()

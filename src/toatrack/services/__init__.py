@@ -9,10 +9,12 @@ which processes make a run, shared by the local runner and compose.yaml.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from .. import transport
-from ..scenario import Scenario, load_scenario
+from ..scenario import Scenario, ScenarioError, load_scenario
 
+# the one list of services (cli.py dispatches `toatrack <service>` from it)
 SERVICES = ("router", "target", "anchor", "mobile", "fusion", "navigator", "recorder")
 
 
@@ -23,12 +25,28 @@ def base_parser(service: str, description: str, *, ident: bool = True) -> argpar
     transport.add_run_args(p)
     if ident:
         p.add_argument("--id", default="0", help="this instance's index")
+    p.set_defaults(service=service)
     return p
 
 
 def load(args: argparse.Namespace) -> Scenario:
+    """Logging, the runner's parent-death watch (as early as possible), and the scenario;
+    a bad scenario ends the process with one line on stderr and status 2."""
+    transport.adopt_parent()
     transport.setup_logging(args.log_level)
-    return load_scenario(args.scenario, overrides=args.overrides)
+    try:
+        return load_scenario(args.scenario, overrides=args.overrides)
+    except ScenarioError as exc:
+        print(f"toatrack {getattr(args, 'service', 'service')}: bad scenario: {exc}",
+              file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def mobile_wait_list(sc: Scenario) -> list[str]:
+    """Who a mobile waits for: its consumers, and every anchor, which must hear its
+    emissions (peers relay nothing, design.md §4)."""
+    return (["fusion/0", "navigator/0", "recorder/0"]
+            + [f"anchor/{i}" for i in range(len(sc.anchors))])
 
 
 def everyone(sc: Scenario) -> list[str]:

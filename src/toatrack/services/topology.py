@@ -17,6 +17,7 @@ import sys
 from dataclasses import dataclass
 
 from ..scenario import Scenario, load_scenario
+from ..transport import RECORDER_EXIT_DEADLINE_S
 
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"
 PROJECT_IMAGE = "toatrack:latest"
@@ -90,13 +91,23 @@ def compose_yaml() -> str:
         "# The same process list as `toatrack launch` (src/toatrack/services/topology.py);",
         "# tests/integration/test_compose.py checks this file is up to date.",
         "# Example 1. Host networking: every endpoint stays on 127.0.0.1.",
-        "# Usage: docker compose build && RUN_ID=demo SPEED=5 docker compose up",
+        "# Usage:",
+        "#   mkdir -p runs    # before the first run: a missing ./runs is created root-owned",
+        "#   export UID GID=$(id -g)    # the services run as you, so they can write ./runs",
+        "#   docker compose build",
+        "#   RUN_ID=demo SPEED=5 EPOCHS=100 docker compose up --abort-on-container-exit \\",
+        "#       --exit-code-from target",
+        "# The target exits after its last epoch (a moment later, so the last estimate is",
+        "# recorded): --abort-on-container-exit then stops the run (the recorder writes",
+        "# runs/$RUN_ID/summary.json and the .rrd on SIGTERM), and --exit-code-from target",
+        "# gives its status: 0 when every epoch was emitted.",
         "name: toatrack",
         "x-toatrack: &toatrack",
         f"  image: {PROJECT_IMAGE}",
         "  build:",
         "    context: .",
         "    dockerfile: docker/Dockerfile",
+        "  user: \"${UID:-1000}:${GID:-1000}\"",
         "  network_mode: host",
         "  init: true",
         "  restart: \"no\"",
@@ -116,7 +127,9 @@ def compose_yaml() -> str:
         cmd = [*module_command(p), *argv]
         lines.append("    command: [" + ", ".join(_q(a) for a in cmd) + "]")
         if p.service == "recorder":
-            lines += ["    volumes:", "      - ./runs:/runs"]
+            # compose's default 10 s before SIGKILL is shorter than the recorder's close
+            grace = int(RECORDER_EXIT_DEADLINE_S + 1)
+            lines += ["    volumes:", "      - ./runs:/runs", f"    stop_grace_period: {grace}s"]
         deps = sorted({q.name for q in compose_plan() if q.stage < p.stage
                        and (q.stage == p.stage - 1 or q.service == "router")})
         lines.append("    depends_on: [" + ", ".join(deps) + "]")

@@ -16,7 +16,13 @@ from ...measurement import MeasurementModel
 from ...model import anchor_id
 from ...scenario import Scenario
 
-JITTERS = ("none", "lognormal", "exponential")
+JITTERS = ("none", "lognormal", "exponential")  # the one list (launch --jitter uses it)
+
+
+def delay_seed(run_seed: int, index: int) -> list[int]:
+    """Seed of anchor `index`'s delay RNG: the run's seed (--seed, else the scenario's)
+    and the anchor id, apart from the noise streams (a third word tags it)."""
+    return [int(run_seed) & 0xFFFFFFFF, int(index), 0xDE1A7]
 
 
 class DelayModel:
@@ -24,7 +30,7 @@ class DelayModel:
     `sigma`) or exponential (mean `scale`). Its own RNG: delays never touch the noise."""
 
     def __init__(self, kind: str = "lognormal", base_ms: float = 1.0, scale_ms: float = 3.0,
-                 sigma: float = 1.0, seed: int = 0):
+                 sigma: float = 1.0, seed: int | list[int] = 0):
         if kind not in JITTERS:
             raise ValueError(f"jitter must be one of {', '.join(JITTERS)}")
         self.kind, self.base, self.scale, self.sigma = kind, base_ms / 1e3, scale_ms / 1e3, sigma
@@ -50,12 +56,23 @@ class AnchorSensor:
         self.position = sc.anchors[index].copy()
         self.run = run
         self.model = MeasurementModel.from_scenario(sc, seed=seed)
+        self.window = messages.EPOCH_WINDOW
+        self.latest = -1  # the highest epoch measured
+
+    def check_epoch(self, epoch: int) -> None:
+        """Raise InvalidMessage("epoch-out-of-window") for an emission too far ahead of the
+        latest one (a spoof: measuring it would only pass it on)."""
+        err = messages.out_of_window(epoch, self.latest + 1, self.window)
+        if err is not None:
+            raise err
 
     def warm_up(self) -> None:
         """One throwaway draw: the first one of a process is slow (imports, caches)."""
         self.model.toa(0, self.id, "target/0", self.position, self.position, 0.0)
 
     def measure(self, em: messages.Emission) -> messages.Toa:
+        self.check_epoch(em.epoch)
+        self.latest = max(self.latest, em.epoch)
         toa = self.model.toa(em.epoch, self.id, em.emitter, self.position,
                              np.asarray(em.position), em.t_emit)
         return messages.Toa(run=self.run, epoch=em.epoch, receiver=self.id, emitter=em.emitter,

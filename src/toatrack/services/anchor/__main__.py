@@ -7,7 +7,7 @@ import time
 
 from ... import messages, transport
 from .. import base_parser, load
-from . import JITTERS, AnchorSensor, DelayModel, DelayQueue
+from . import JITTERS, AnchorSensor, DelayModel, DelayQueue, delay_seed
 
 
 def build_parser():
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     with transport.Service("anchor", index, args) as svc:
         sensor = AnchorSensor(sc, index, svc.run, seed=args.seed)
         delays = DelayModel(args.jitter, args.delay_ms, args.jitter_ms, args.jitter_sigma,
-                            seed=(sc.seed * 7919 + index) & 0xFFFFFFFF)
+                            seed=delay_seed(sc.seed if args.seed is None else args.seed, index))
         queue = DelayQueue()
         sensor.warm_up()
         state = {"published": 0, "last_epoch": -1, "position": sensor.position.tolist()}

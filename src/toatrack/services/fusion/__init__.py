@@ -5,18 +5,30 @@ tested on its own: an epoch closes when every expected (receiver, emitter) pair 
 reported or when its deadline (measured from its first sample) has passed; epochs close
 in order; a sample for a closed epoch is late and counted; an epoch nobody reported for
 is closed empty (the estimator then predicts) once a later one is due, so the tracker's
-state advances one epoch at a time as in the offline simulator.
+state advances one epoch at a time as in the offline simulator. A sample more than
+`window` epochs ahead of the next expected epoch is refused ("out-of-window"): closing
+the gap would run the estimator once per skipped epoch.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ... import messages
 from ...estimators import Estimator
-from ...model import TARGET_ID, EpochData, Estimate, ToaSample, parse_entity
+from ...model import (
+    STATUS_DEGRADED,
+    STATUS_OK,
+    TARGET_ID,
+    EpochData,
+    Estimate,
+    ToaSample,
+    parse_entity,
+)
 
 
 def sample_order(s: ToaSample) -> tuple:
@@ -42,18 +54,29 @@ class ClosedEpoch:
     closed_at: float
     expected: set[str]  # receivers expected when it closed
     reason: str  # "complete" | "deadline" | "empty"
+    expected_pairs: set[tuple[str, str]] = field(default_factory=set)  # (receiver, emitter)
 
     @property
     def missing(self) -> list[str]:
         return sorted(self.expected - {s.receiver for s in self.samples})
+
+    @property
+    def missing_pairs(self) -> list[tuple[str, str]]:
+        """Expected (receiver, emitter) pairs absent, in the solvers' order."""
+        have = {(s.receiver, s.emitter) for s in self.samples}
+        return sorted(self.expected_pairs - have,
+                      key=lambda p: sample_order(ToaSample(p[0], p[1], 0.0, None)))
 
 
 class EpochAssembler:
     """Buffers samples per epoch; `due(now)` returns the epochs ready to estimate."""
 
     def __init__(self, deadline_s: float, mobiles: list[str], target: str = TARGET_ID,
-                 anchors: list[str] | None = None):
+                 anchors: list[str] | None = None, window: int = messages.EPOCH_WINDOW,
+                 start_epoch: int = 0):
         self.deadline = float(deadline_s)
+        self.window = int(window)
+        self.start_epoch = int(start_epoch)  # the window's reference before any sample
         self.mobiles = list(mobiles)
         self.target = target
         self.anchors: set[str] = set(anchors or [])
@@ -62,6 +85,7 @@ class EpochAssembler:
         self.late = 0
         self.late_by_receiver: dict[str, int] = {}
         self.duplicates = 0
+        self.out_of_window = 0
 
     def discover(self, anchor: str) -> bool:
         """An anchor became known (from a sample or its liveliness token); True if new."""
@@ -79,9 +103,17 @@ class EpochAssembler:
         pairs |= {(m, self.target) for m in self.mobiles}
         return pairs
 
+    def expected_epoch(self) -> int:
+        """The next epoch to close (the window's reference)."""
+        return self.start_epoch if self.next_epoch is None else self.next_epoch
+
     def add(self, epoch: int, sample: ToaSample, now: float | None = None) -> str:
-        """Take one sample: "accepted", "late" (its epoch already closed) or "duplicate"."""
+        """Take one sample: "accepted", "late" (its epoch already closed), "duplicate" or
+        "out-of-window" (too far ahead: dropped, and its anchor not discovered)."""
         now = time.time() if now is None else now
+        if epoch > self.expected_epoch() + self.window:
+            self.out_of_window += 1
+            return "out-of-window"
         if sample.receiver.startswith("anchor/"):
             self.discover(sample.receiver)
         if self.next_epoch is None:
@@ -136,19 +168,24 @@ class EpochAssembler:
             samples = sorted(p.samples.values(), key=sample_order) if p else []
             out.append(ClosedEpoch(epoch=j, samples=samples,
                                    first_arrival=p.first if p else None, closed_at=now,
-                                   expected=self.expected_receivers(), reason=reason))
+                                   expected=self.expected_receivers(), reason=reason,
+                                   expected_pairs=self.expected_pairs()))
             self.next_epoch = j + 1
         return out
 
 
 class FusionCore:
-    """Runs the estimator on closed epochs with the commands the mobiles executed."""
+    """Runs the estimator on closed epochs with the commands the mobiles executed.
+
+    Commands arrive on a Zenoh thread (`on_command`) while the main thread estimates:
+    the command table has its own lock, and `controls` returns a snapshot."""
 
     def __init__(self, estimator: Estimator, epoch_interval: float, mobiles: list[str]):
         self.estimator = estimator
         self.dt = float(epoch_interval)
         self.mobiles = list(mobiles)
         self.commands: dict[str, dict[int, np.ndarray]] = {m: {} for m in self.mobiles}
+        self._lock = threading.Lock()
 
     @staticmethod
     def warm_up(sc, name: str) -> None:
@@ -162,19 +199,22 @@ class FusionCore:
         simulate_run(sc, name, seed=sc.seed + 104729, estimator=for_scenario(sc, name), epochs=2)
 
     def on_command(self, mobile: str, epoch: int, velocity) -> None:
-        if mobile in self.commands:
-            self.commands[mobile][epoch] = np.asarray(velocity, dtype=float)
+        v = np.asarray(velocity, dtype=float)
+        with self._lock:
+            if mobile in self.commands:
+                self.commands[mobile][epoch] = v
 
     def controls(self, epoch: int) -> dict[str, np.ndarray]:
         """Velocity each mobile executed over [epoch-1, epoch]: the command issued at epoch-1,
         or the last earlier one it held."""
         out = {}
-        for m, cmds in self.commands.items():
-            older = [e for e in cmds if e <= epoch - 1]
-            if older:
-                out[m] = cmds[max(older)]
-            for e in [e for e in cmds if e < epoch - 50]:
-                del cmds[e]
+        with self._lock:
+            for m, cmds in self.commands.items():
+                older = [e for e in cmds if e <= epoch - 1]
+                if older:
+                    out[m] = cmds[max(older)]
+                for e in [e for e in cmds if e < epoch - 50]:
+                    del cmds[e]
         return out
 
     def estimate(self, closed: ClosedEpoch) -> Estimate:
@@ -183,4 +223,19 @@ class FusionCore:
         est = self.estimator.step(data, self.controls(closed.epoch), closed.expected)
         if not est.solve_s:
             est.solve_s = time.perf_counter() - t0
+        mark_partial(est, closed)
         return est
+
+
+def mark_partial(est: Estimate, closed: ClosedEpoch) -> None:
+    """`missing` lists receivers that sent nothing; an anchor that reported the target but
+    whose sample of a mobile was late is not in it. Such an epoch is not "ok": make it
+    "degraded" and say which pairs were absent (receivers that sent nothing are already
+    in `missing`). The estimators' own statuses are left alone otherwise."""
+    gone = set(closed.missing)
+    partial = [p for p in closed.missing_pairs if p[0] not in gone]
+    if not partial or est.status != STATUS_OK:
+        return
+    est.status = STATUS_DEGRADED
+    what = "late/missing samples: " + ", ".join(f"{r}<-{e}" for r, e in partial)
+    est.detail = f"{est.detail}; {what}" if est.detail else what

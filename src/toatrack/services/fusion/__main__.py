@@ -47,13 +47,21 @@ def main(argv: list[str] | None = None) -> int:
         def on_toa(msg: messages.Toa, _s) -> None:
             with lock:
                 verdict = asm.add(msg.epoch, msg.sample())
+                expected = asm.expected_epoch()
+            if verdict == "out-of-window":  # counted by transport.receive
+                raise (messages.out_of_window(msg.epoch, expected, asm.window)
+                       or messages.InvalidMessage("epoch-out-of-window"))
             if verdict == "late":
                 svc.counters.count_late(messages.TOA)
             wake.set()
 
         def on_cmd(msg: messages.CommandMsg, _s) -> None:
             with lock:
-                core.on_command(msg.mobile, msg.epoch, msg.velocity)
+                expected = asm.expected_epoch()
+            err = messages.out_of_window(msg.epoch, expected, asm.window)
+            if err is not None:
+                raise err
+            core.on_command(msg.mobile, msg.epoch, msg.velocity)
 
         def on_alive(sample: zenoh.Sample) -> None:
             try:
@@ -83,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                 state["late"] = asm.late
                 state["late_by_receiver"] = dict(asm.late_by_receiver)
                 state["pending"] = sorted(asm.pending)
+                state["out_of_window"] = asm.out_of_window
             return dict(state)
 
         svc.wait_for(transport.wait_list(args.wait_for, ["recorder/0"]), args.wait_timeout)

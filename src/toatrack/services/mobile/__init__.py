@@ -34,19 +34,31 @@ class MobileNode:
         self.epoch = -1  # the epoch whose position the vehicle holds
         self.commands: dict[int, np.ndarray] = {}
         self.held = 0  # epochs moved on a held (late or missing) command
+        self.window = messages.EPOCH_WINDOW
         self._lock = threading.Lock()
 
+    def check_epoch(self, epoch: int) -> None:
+        """Raise InvalidMessage("epoch-out-of-window") for an epoch too far ahead of the next
+        one expected: a spoofed truth epoch must not make the vehicle advance (loop) that
+        far, nor a command sit in the table forever."""
+        err = messages.out_of_window(epoch, self.epoch + 1, self.window)
+        if err is not None:
+            raise err
+
     def on_command(self, cmd: messages.CommandMsg) -> None:
+        self.check_epoch(cmd.epoch)
         with self._lock:
             if cmd.epoch >= self.epoch:  # a command for an epoch already moved past is useless
                 self.commands[cmd.epoch] = np.asarray(cmd.velocity, dtype=float)
 
     def on_target(self, em: messages.Emission) -> tuple[messages.Emission, messages.Toa] | None:
-        """The target emitted epoch j: move to z_j, emit, measure phi. None if stale."""
+        """The target emitted epoch j: move to z_j, emit, measure phi. None if stale; raises
+        InvalidMessage if j is too far ahead (check_epoch)."""
         j = em.epoch
         with self._lock:
             if j <= self.epoch:
                 return None
+            self.check_epoch(j)
             if self.epoch < 0:
                 self.epoch = 0  # z_0 = start; later epochs move from here
             while self.epoch < j:

@@ -8,7 +8,7 @@ import time
 
 from ... import messages, transport
 from ...model import TARGET_ID
-from .. import base_parser, load
+from .. import base_parser, load, mobile_wait_list
 from . import MobileNode
 
 
@@ -34,11 +34,14 @@ def main(argv: list[str] | None = None) -> int:
             svc.keys.cmd(node.id),
             transport.receive(svc, messages.COMMAND, sc.dimension,
                               lambda m, _s: node.on_command(m)))
+        def on_truth(m: messages.Emission, _s) -> None:
+            node.check_epoch(m.epoch)  # raises: counted by transport.receive
+            inbox.put(m)
+
         sub_truth = svc.session.declare_subscriber(
             svc.keys.truth(TARGET_ID),
-            transport.receive(svc, messages.EMISSION, sc.dimension, lambda m, _s: inbox.put(m)))
-        svc.wait_for(transport.wait_list(args.wait_for,
-                                         ["fusion/0", "navigator/0", "recorder/0"]),
+            transport.receive(svc, messages.EMISSION, sc.dimension, on_truth))
+        svc.wait_for(transport.wait_list(args.wait_for, mobile_wait_list(sc)),
                      args.wait_timeout)
         svc.ready(lambda: dict(state))
         while svc.running():
@@ -46,7 +49,11 @@ def main(argv: list[str] | None = None) -> int:
                 em = inbox.get(timeout=0.05)
             except queue.Empty:
                 continue
-            out = node.on_target(em)
+            try:
+                out = node.on_target(em)
+            except messages.InvalidMessage as err:  # far ahead (raced check_epoch)
+                svc.counters.drop(messages.EMISSION, err, svc.keys.truth(TARGET_ID))
+                continue
             if out is None:
                 continue
             own, phi = out

@@ -17,10 +17,19 @@ class NavigatorCore:
                                   {k: m.max_speed for k, m in zip(sc.mobile_ids, sc.mobiles,
                                                                   strict=True)})
         self.last_epoch = -1
+        self.window = messages.EPOCH_WINDOW
+
+    def check_epoch(self, epoch: int) -> None:
+        """Raise InvalidMessage("epoch-out-of-window") for an estimate too far ahead: taken,
+        it would make every real estimate after it look old."""
+        err = messages.out_of_window(epoch, self.last_epoch + 1, self.window)
+        if err is not None:
+            raise err
 
     def commands(self, msg: messages.EstimateMsg) -> list[messages.CommandMsg]:
         if msg.epoch <= self.last_epoch:
             return []
+        self.check_epoch(msg.epoch)
         self.last_epoch = msg.epoch
         cmds = self.nav.commands(msg.to_estimate())
         return [messages.CommandMsg.from_command(self.run, msg.epoch, c) for c in cmds.values()]

@@ -22,9 +22,13 @@ def main(argv: list[str] | None = None) -> int:
         inbox: queue.Queue = queue.Queue()
         pubs = {k: svc.session.declare_publisher(svc.keys.cmd(k)) for k in sc.mobile_ids}
         state = {"last_epoch": -1, "commands": 0}
+        def on_estimate(m: messages.EstimateMsg, _s) -> None:
+            core.check_epoch(m.epoch)  # raises: counted by transport.receive
+            inbox.put(m)
+
         sub = svc.session.declare_subscriber(
             svc.keys.estimate_all(),
-            transport.receive(svc, messages.ESTIMATE, sc.dimension, lambda m, _s: inbox.put(m)))
+            transport.receive(svc, messages.ESTIMATE, sc.dimension, on_estimate))
         svc.wait_for(transport.wait_list(args.wait_for, ["fusion/0", "recorder/0"]),
                      args.wait_timeout)
         svc.ready(lambda: dict(state))
@@ -33,7 +37,12 @@ def main(argv: list[str] | None = None) -> int:
                 est = inbox.get(timeout=0.05)
             except queue.Empty:
                 continue
-            for cmd in core.commands(est):
+            try:
+                cmds = core.commands(est)
+            except messages.InvalidMessage as err:  # far ahead (raced check_epoch)
+                svc.counters.drop(messages.ESTIMATE, err, svc.keys.estimate())
+                continue
+            for cmd in cmds:
                 pubs[cmd.mobile].put(messages.encode(cmd))
                 state["commands"] += 1
             state["last_epoch"] = core.last_epoch

@@ -25,6 +25,18 @@ class RunSummary:
         self.truth.update({m: {} for m in self.mobiles})
         self.estimates: dict[int, messages.EstimateMsg] = {}
         self.late = 0
+        self.window = messages.EPOCH_WINDOW
+        self.latest = -1  # the highest epoch accepted (of any message)
+
+    def check_epoch(self, epoch: int) -> None:
+        """Accept an epoch, or raise InvalidMessage("epoch-out-of-window") if it is too far
+        ahead of the latest one seen: a spoofed epoch would otherwise stretch the summary's
+        per-epoch loop (and the recording's timeline) to it."""
+        err = messages.out_of_window(epoch, self.latest + 1, self.window)
+        if err is not None:
+            raise err
+        if epoch > self.latest:
+            self.latest = epoch
 
     def on_truth(self, em: messages.Emission) -> None:
         self.truth.setdefault(em.emitter, {})[em.epoch] = np.asarray(em.position)

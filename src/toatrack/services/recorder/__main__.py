@@ -30,7 +30,8 @@ def build_parser():
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     sc = load(args)
-    with transport.Service("recorder", args.id, args) as svc:
+    with transport.Service("recorder", args.id, args,
+                           exit_deadline_s=transport.RECORDER_EXIT_DEADLINE_S) as svc:
         run_dir = args.out / svc.run
         run_dir.mkdir(parents=True, exist_ok=True)
         rec = RunRecording(svc.run, run_dir / f"{svc.run}.rrd", dimension=sc.dimension,
@@ -43,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         fusion_status: dict = {}
 
         def on_msg(msg, sample) -> None:
+            summary.check_epoch(msg.epoch)  # raises: counted by transport.receive
             inbox.put(("msg", msg, time.time()))
 
         def on_alive(sample: zenoh.Sample) -> None:
@@ -84,14 +86,30 @@ def main(argv: list[str] | None = None) -> int:
             elif isinstance(msg, messages.CommandMsg):
                 rec.log_command(msg.epoch, msg.to_command(), wall_time=msg.sent)
 
+        def handle_safe(item) -> None:
+            """One item; an exception (from the recording, say) is counted as a dropped
+            message ("record-error", logged once per kind) and the recorder goes on."""
+            try:
+                handle(item)
+            except Exception as exc:
+                what, obj, _now = item
+                kind, key = ("health", obj[0]) if what == "alive" else (obj.kind, "")
+                svc.counters.error(kind, "record-error", exc, key)
+
         malformed_seen: dict[str, int] = {}
 
         def note_malformed() -> None:
             for kind, c in svc.counters.snapshot().items():
-                if c["malformed"] > malformed_seen.get(kind, 0):
-                    rec.log_event(f"{c['malformed'] - malformed_seen.get(kind, 0)} malformed "
-                                  f"{kind} message(s) dropped: {c['reasons']}", level="WARN")
+                n = c["malformed"] - malformed_seen.get(kind, 0)
+                if n > 0:
                     malformed_seen[kind] = c["malformed"]
+                    try:
+                        rec.log_event(f"{n} malformed {kind} message(s) dropped: "
+                                      f"{c['reasons']}", level="WARN")
+                    except Exception:  # the recording failed: say so once, go on
+                        if not malformed_seen.get("!event-error"):
+                            malformed_seen["!event-error"] = 1
+                            svc.log.exception("logging an event to the recording failed")
 
         def write_summary() -> dict:
             extra = {"fusion": fusion_status, "scenario": sc.name,
@@ -108,9 +126,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             while svc.running():
                 try:
-                    handle(inbox.get(timeout=0.05))
+                    handle_safe(inbox.get(timeout=0.05))
                     while True:
-                        handle(inbox.get_nowait())
+                        handle_safe(inbox.get_nowait())
                 except queue.Empty:
                     pass
                 if time.time() >= next_poll:
@@ -126,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             # drain what arrived before the stop
             try:
                 while True:
-                    handle(inbox.get_nowait())
+                    handle_safe(inbox.get_nowait())
             except queue.Empty:
                 pass
             note_malformed()

@@ -22,10 +22,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     transport.setup_logging(args.log_level)
-    if args.listen is None:
-        args.listen = [transport.DEFAULT_ROUTER]
+    # the default listener (DEFAULT_ROUTER) comes from zenoh_config, so that -c FILE's
+    # listen endpoints are kept when -l is not given
     with transport.Service("router", "0", args, mode="router") as svc:
-        svc.ready(lambda: {"listen": args.listen})
+        svc.ready(lambda: {"listen": args.listen or "default/config"})
         while svc.running(0.1):
             pass
     return 0

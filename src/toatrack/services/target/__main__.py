@@ -1,5 +1,10 @@
 """`toatrack target`: waits for every service of the run, then publishes the target's
-Emission once per epoch on the scenario's clock (times the real-time factor)."""
+Emission once per epoch on the scenario's clock (times the real-time factor).
+
+Exit status 0 only when every epoch was emitted (1: the services it waits for did not come
+up, or it was stopped first): `docker compose up --exit-code-from target` reports it. After
+the last epoch it stays up `--linger` seconds so the last estimate gets recorded before
+compose's --abort-on-container-exit stops the run."""
 
 from __future__ import annotations
 
@@ -7,6 +12,7 @@ import sys
 import time
 
 from ... import messages, transport
+from ...model import TARGET_ID
 from .. import base_parser, everyone, load
 from . import TargetEmitter
 
@@ -15,8 +21,9 @@ def build_parser():
     p = base_parser("target", __doc__)
     p.add_argument("--epochs", type=int, default=None, help="default: the scenario's")
     p.add_argument("--seed", type=int, default=None, help="default: the scenario's")
-    p.add_argument("--linger", type=float, default=0.0,
-                   help="seconds to stay up after the last epoch")
+    p.add_argument("--linger", type=float, default=None,
+                   help="seconds to stay up after the last epoch (default: 2 epochs of wall "
+                        "time + fusion's default deadline (0.4 epoch) + 0.5 s)")
     return p
 
 
@@ -28,24 +35,40 @@ def main(argv: list[str] | None = None) -> int:
         emitter = TargetEmitter(sc, svc.run, seed=args.seed)
         pub = svc.session.declare_publisher(svc.keys.truth(emitter.emission(0).emitter))
         state = {"epoch": -1, "epochs": epochs}
-        svc.wait_for(transport.wait_list(args.wait_for, everyone(sc)), args.wait_timeout)
+        if not svc.wait_for(transport.wait_list(args.wait_for, everyone(sc)),
+                            args.wait_timeout):
+            if svc.running():
+                svc.log.error("the run's services did not all come up within %.0f s: not "
+                              "starting the clock", args.wait_timeout)
+            pub.undeclare()
+            return 1
         deadline = time.time() + args.wait_timeout
         while svc.running() and not pub.matching_status.matching and time.time() < deadline:
             svc.stop.wait(0.02)
+        if not pub.matching_status.matching:
+            if svc.running():
+                svc.log.error("no subscriber matches %s after %.0f s: not starting the clock",
+                              svc.keys.truth(TARGET_ID), args.wait_timeout)
+            pub.undeclare()
+            return 1
         svc.ready(lambda: dict(state))
         clock = transport.EpochClock(sc.epoch_interval, args.speed, t0=time.time() + 0.05)
+        linger = (args.linger if args.linger is not None
+                  else 2.4 * clock.wall_interval + 0.5)
         svc.log.info("clock starts: %d epochs, %.3f s wall each", epochs, clock.wall_interval)
+        done = False
         for j in range(epochs):
             if not clock.sleep_until(j, svc.stop):
                 break
             pub.put(messages.encode(emitter.emission(j)))
             state["epoch"] = j
         else:
+            done = True
             state["state"] = "done"
             svc.log.info("all %d epochs emitted", epochs)
-            svc.running(args.linger)
+            svc.running(linger)
         pub.undeclare()
-    return 0
+    return 0 if done else 1
 
 
 if __name__ == "__main__":
