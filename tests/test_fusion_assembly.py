@@ -226,6 +226,9 @@ def test_assembler_refuses_epochs_far_ahead():
     # the gap up to the edge closes empty: at most `window` epochs, never 200 000
     closed = asm.due(3.6)
     assert len(closed) == asm.window + 1 and closed[-1].epoch == 1 + asm.window
+    # a fusion (re)started mid-run takes its reference from the target's epoch
+    late = EpochAssembler(0.5, ["mobile/0"], start_epoch=500)
+    assert late.add(520, s("anchor/0"), 1.0) == "accepted" and late.next_epoch == 520
 
 
 class _OkEstimator:
@@ -305,9 +308,12 @@ def test_mobile_navigator_anchor_and_recorder_refuse_epochs_far_ahead(sc):
     assert node.on_target(target.emission(1)) is not None  # the real run goes on
 
     anchor = AnchorSensor(sc, 3, "r")
+    anchor.measure(target.emission(0))
     with pytest.raises(messages.InvalidMessage):
         anchor.measure(far)
-    anchor.measure(target.emission(0))
+    late_start = target.emission(0)
+    late_start.epoch = 500  # an anchor restarted at epoch 500 measures it
+    AnchorSensor(sc, 3, "r").measure(late_start)
 
     nav = NavigatorCore(sc, "r")
     est = messages.EstimateMsg("r", 10**6, "target/0", [0.0, 0.0], [0.0, 0.0],
@@ -317,6 +323,10 @@ def test_mobile_navigator_anchor_and_recorder_refuse_epochs_far_ahead(sc):
     assert nav.last_epoch == -1
     est.epoch = 0
     assert nav.commands(est)
+    restarted = NavigatorCore(sc, "r")
+    restarted.start_epoch = 500  # from the target's health (Service.run_epoch)
+    est.epoch = 520
+    assert restarted.commands(est)
 
     rs = RunSummary("r", ["mobile/0"], capture_radius=0.5)
     rs.check_epoch(3)
@@ -374,10 +384,14 @@ def test_child_whose_runner_is_gone_exits_at_once():
     assert p.returncode == 0 and "ran on" in p.stdout
 
 
-def test_bad_scenario_is_one_line_and_status_2(capsys, tmp_path):
-    from toatrack import launch
+def test_bad_scenario_is_one_line_and_status_2(capsys, tmp_path, monkeypatch):
+    from toatrack import launch, transport
     from toatrack.services import load
     from toatrack.services.fusion.__main__ import build_parser
+
+    # not in this process: PR_SET_PDEATHSIG on pytest, logging reconfigured
+    monkeypatch.setattr(transport, "adopt_parent", lambda: None)
+    monkeypatch.setattr(transport, "setup_logging", lambda level="INFO": None)
 
     args = build_parser().parse_args(["--scenario", "example1", "--set", "noise.nope=1"])
     with pytest.raises(SystemExit) as exc:

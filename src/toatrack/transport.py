@@ -383,6 +383,15 @@ class Service:
             self.log.debug("health query failed: %s", exc)
         return out
 
+    def run_epoch(self, timeout: float = 0.3) -> int:
+        """The target's latest emitted epoch (its health reply), -1 if it is not up: a
+        service (re)started mid-run starts its epoch window there, not at 0."""
+        for st in self.query_health("target", timeout=timeout).values():
+            e = st.get("epoch") if isinstance(st, dict) else None
+            if isinstance(e, int) and not isinstance(e, bool) and 0 <= e < messages.MAX_EPOCH:
+                return e
+        return -1
+
     def wait_for(self, peers: Iterable[str], timeout: float = 30.0) -> bool:
         """Wait until every "service/id" in `peers` answers a health query (so our links to
         it are up); False on timeout or stop."""

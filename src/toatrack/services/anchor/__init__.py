@@ -62,6 +62,8 @@ class AnchorSensor:
     def check_epoch(self, epoch: int) -> None:
         """Raise InvalidMessage("epoch-out-of-window") for an emission too far ahead of the
         latest one (a spoof: measuring it would only pass it on)."""
+        if self.latest < 0:  # the first one sets the reference: a restarted anchor must
+            return  # measure epoch 500 too (a spoof ahead of it only rejects other spoofs)
         err = messages.out_of_window(epoch, self.latest + 1, self.window)
         if err is not None:
             raise err

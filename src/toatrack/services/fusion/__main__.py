@@ -96,6 +96,10 @@ def main(argv: list[str] | None = None) -> int:
 
         svc.wait_for(transport.wait_list(args.wait_for, ["recorder/0"]), args.wait_timeout)
         svc.ready(status)
+        restart_at = svc.run_epoch()  # > -1 only when (re)started mid-run
+        with lock:
+            if asm.next_epoch is None:
+                asm.start_epoch = max(0, restart_at)
         while svc.running():
             with lock:
                 nd = asm.next_due()

@@ -18,11 +18,13 @@ class NavigatorCore:
                                                                   strict=True)})
         self.last_epoch = -1
         self.window = messages.EPOCH_WINDOW
+        self.start_epoch = 0  # the window's reference before any estimate (run_epoch)
 
     def check_epoch(self, epoch: int) -> None:
         """Raise InvalidMessage("epoch-out-of-window") for an estimate too far ahead: taken,
         it would make every real estimate after it look old."""
-        err = messages.out_of_window(epoch, self.last_epoch + 1, self.window)
+        err = messages.out_of_window(epoch, max(self.last_epoch + 1, self.start_epoch),
+                                     self.window)
         if err is not None:
             raise err
 

@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
         svc.wait_for(transport.wait_list(args.wait_for, ["fusion/0", "recorder/0"]),
                      args.wait_timeout)
         svc.ready(lambda: dict(state))
+        core.start_epoch = max(0, svc.run_epoch())  # > 0 only when restarted mid-run
         while svc.running():
             try:
                 est = inbox.get(timeout=0.05)

@@ -122,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
         svc.ready(lambda: {"estimates": len(summary.estimates),
                            "last_estimate": max(summary.estimates, default=-1)})
+        summary.latest = max(summary.latest, svc.run_epoch())  # started mid-run: from there
         next_poll = time.time() + 0.5
         try:
             while svc.running():
