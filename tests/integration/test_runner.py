@@ -157,3 +157,21 @@ def test_completion_needs_all_epochs_the_last_estimate_and_95_percent(tmp_path):
         assert "stopped" in r.incomplete()
     finally:
         r._log_file.close()
+
+
+def test_target_does_not_start_its_clock_without_its_services():
+    port = free_port()  # nobody there
+    p = subprocess.run([sys.executable, "-m", "toatrack.services.target", "-e",
+                        f"tcp/127.0.0.1:{port}", "--run-id", "alone", "--wait-for", "fusion/0",
+                        "--wait-timeout", "1", "--epochs", "3"],
+                       capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert p.returncode == 1, p.stderr
+    assert "not starting the clock" in p.stderr and "clock starts" not in p.stderr
+
+
+def test_service_with_a_bad_scenario_says_so_in_one_line():
+    p = subprocess.run([sys.executable, "-m", "toatrack.services.anchor", "--id", "0",
+                        "--scenario", "no-such-scenario"],
+                       capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert p.returncode == 2
+    assert p.stderr.startswith("toatrack anchor: bad scenario: ") and "Traceback" not in p.stderr
