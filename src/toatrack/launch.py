@@ -202,7 +202,8 @@ class Runner:
 
     def _query(self, service: str) -> dict | None:
         try:
-            for rep in self.session.get(self.keys.health(service, "0"), timeout=0.3):
+            for rep in self.session.get(self.keys.health(service, "0"), timeout=0.3,
+                                        consolidation=transport.NO_CONSOLIDATION):
                 if rep.ok is not None:
                     return messages.unpack(rep.ok.payload.to_bytes())
         except Exception:

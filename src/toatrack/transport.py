@@ -15,6 +15,7 @@ import argparse
 import ctypes
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -30,6 +31,7 @@ from . import messages
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_LEASE_MS = 3000
+NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE  # for health queries (see query_health)
 PARENT_PID_ENV = "TOATRACK_PARENT_PID"  # set by the runner: the pid a child must have as parent
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -306,6 +308,12 @@ class Service:
                            self.exit_deadline_s)
             os._exit(1)
 
+        # and a backstop that needs no GIL (a thread blocked in native code holding it
+        # would stall the timer): SIGALRM's default action ends the process one second later
+        try:
+            signal.alarm(int(math.ceil(self.exit_deadline_s)) + 1)
+        except (AttributeError, ValueError, OSError):
+            pass
         self._exit_timer = threading.Timer(self.exit_deadline_s, force)
         self._exit_timer.daemon = True
         self._exit_timer.start()
@@ -370,7 +378,11 @@ class Service:
         """{"service/id": status} of every service answering under this run's prefix."""
         out = {}
         try:
-            replies = self.session.get(self.keys.health_all(service), timeout=timeout)
+            # no consolidation: replies as they come. With the default one replies are held
+            # until every route has answered, so one peer whose link is going down makes
+            # the whole query come back empty, every time until the link is gone.
+            replies = self.session.get(self.keys.health_all(service), timeout=timeout,
+                                       consolidation=NO_CONSOLIDATION)
             for rep in replies:
                 if rep.ok is None:
                     continue

@@ -104,7 +104,7 @@ def hostile(run: str) -> list[tuple[str, str, bytes]]:
 
 
 def query(s, key) -> dict:
-    for rep in s.get(key, timeout=2.0):
+    for rep in s.get(key, timeout=2.0, consolidation=transport.NO_CONSOLIDATION):
         if rep.ok is not None:
             return messages.unpack(rep.ok.payload.to_bytes())
     return {}

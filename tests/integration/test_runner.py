@@ -13,6 +13,7 @@ import time
 import pytest
 
 from toatrack.recording import verify
+from toatrack.transport import RECORDER_EXIT_DEADLINE_S
 
 from .conftest import free_port, listening_ports, pid_alive
 
@@ -117,7 +118,9 @@ def test_sigkill_to_the_runner_leaves_no_orphan(tmp_path):
         assert len(pids) == 21
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-        assert_nothing_left(pids, port, timeout=15.0)
+        # SIGTERM by PDEATHSIG; whatever is stuck then ends at its exit deadline (the
+        # recorder's is the longest), at the latest by SIGALRM a second later
+        assert_nothing_left(pids, port, timeout=RECORDER_EXIT_DEADLINE_S + 8.0)
         # the children got SIGTERM (PDEATHSIG): the recorder still closed its recording
         end = time.time() + 10
         while time.time() < end and not (tmp_path / "cli-kill" / "summary.json").exists():
