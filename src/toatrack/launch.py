@@ -64,7 +64,11 @@ class Runner:
     """Starts, watches and stops one run's processes (also used by the integration tests).
 
     Every service line goes to DIR/<run>/launch.log prefixed with its process name, and is
-    echoed to `log` (default stderr; None: the file only)."""
+    echoed to `log` (default stderr; None: the file only).
+
+    A child gets its parent-death signal when the *thread* that started it ends (Linux
+    PR_SET_PDEATHSIG): start processes (`start`, `restart`) from a thread that lives until
+    `shutdown`."""
 
     def __init__(self, scenario: str = "example1", *, run_id: str | None = None,
                  out: Path | str = "runs", port: int = 7447, speed: float = 5.0,

@@ -162,12 +162,12 @@ def set_pdeathsig(sig: int = signal.SIGTERM) -> None:
         _LIBC.prctl(1, int(sig), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
 
 
-def adopt_parent() -> int | None:
+def adopt_parent(sig: int = signal.SIGTERM) -> int | None:
     """Die with the runner: set PR_SET_PDEATHSIG, then close the race where the runner died
     before that call. The runner puts its pid in TOATRACK_PARENT_PID; if our parent is
     not that pid any more, exit at once (status 1). Returns the expected parent pid (None:
-    not started by the runner). Idempotent."""
-    set_pdeathsig()
+    not started by the runner). Idempotent (the last call's signal holds)."""
+    set_pdeathsig(sig)
     want = os.environ.get(PARENT_PID_ENV)
     if not want:
         return None
@@ -254,8 +254,13 @@ class Service:
 
     def __init__(self, name: str, ident: str | int, args: argparse.Namespace,
                  mode: str = "peer", run: str | None = None,
-                 exit_deadline_s: float = EXIT_DEADLINE_S):
-        parent = adopt_parent()
+                 exit_deadline_s: float = EXIT_DEADLINE_S,
+                 parent_death_signal: int = signal.SIGKILL):
+        # SIGKILL by default: when the runner is gone nobody needs a clean exit, and the
+        # kernel's kill cannot be stalled (a Python handler, or our exit timers, can be, by
+        # a thread stuck in native code holding the GIL). The recorder asks for SIGTERM: it
+        # must close its recording.
+        parent = adopt_parent(parent_death_signal)
         self.name = name
         self.exit_deadline_s = float(exit_deadline_s)
         self.ident = str(ident)

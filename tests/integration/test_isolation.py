@@ -24,9 +24,15 @@ def test_two_runs_sharing_one_router_are_isolated(make_runner):
     runs = [first, second]
     assert "router" in first.children and "router" not in second.children
     done = {}
+    hold = threading.Event()
 
     def go(r):
-        done[r.run_id] = r.start(ready_timeout=90) and r.wait_done()
+        try:
+            done[r.run_id] = r.start(ready_timeout=90) and r.wait_done()
+        finally:
+            # a child gets PDEATHSIG when the *thread* that started it ends: this one must
+            # outlive the run (the first run's router serves the second run too)
+            hold.wait(240)
 
     threads = [threading.Thread(target=go, args=(r,)) for r in runs]
     threads[0].start()
@@ -34,10 +40,14 @@ def test_two_runs_sharing_one_router_are_isolated(make_runner):
     while time.time() < end and "router/0" not in (first.tokens() if first.session else set()):
         time.sleep(0.1)
     threads[1].start()
-    for t in threads:
-        t.join(timeout=180)
+    end = time.time() + 180
+    while time.time() < end and len(done) < 2:
+        time.sleep(0.2)
     second.shutdown()  # the router's owner last
     first.shutdown()
+    hold.set()
+    for t in threads:
+        t.join(timeout=30)
     for r in runs:
         assert done.get(r.run_id), log_of(r)
         s = json.loads((r.run_dir / "summary.json").read_text())

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import queue
+import signal
 import sys
 import time
 from pathlib import Path
@@ -31,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     sc = load(args)
     with transport.Service("recorder", args.id, args,
-                           exit_deadline_s=transport.RECORDER_EXIT_DEADLINE_S) as svc:
+                           exit_deadline_s=transport.RECORDER_EXIT_DEADLINE_S,
+                           parent_death_signal=signal.SIGTERM) as svc:
         run_dir = args.out / svc.run
         run_dir.mkdir(parents=True, exist_ok=True)
         rec = RunRecording(svc.run, run_dir / f"{svc.run}.rrd", dimension=sc.dimension,
