@@ -382,6 +382,12 @@ def test_child_whose_runner_is_gone_exits_at_once():
     p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 0 and "ran on" in p.stdout
+    # started by hand (no runner): no parent-death signal, no watch
+    env.pop("TOATRACK_PARENT_PID")
+    code = "from toatrack import transport; print(transport.adopt_parent())"
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0 and p.stdout.strip() == "None"
 
 
 def test_bad_scenario_is_one_line_and_status_2(capsys, tmp_path, monkeypatch):

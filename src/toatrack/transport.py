@@ -165,9 +165,11 @@ def set_pdeathsig(sig: int = signal.SIGTERM) -> None:
 def adopt_parent(sig: int = signal.SIGTERM) -> int | None:
     """Die with the runner: set PR_SET_PDEATHSIG, then close the race where the runner died
     before that call. The runner puts its pid in TOATRACK_PARENT_PID; if our parent is
-    not that pid any more, exit at once (status 1). Returns the expected parent pid (None:
-    not started by the runner). Idempotent (the last call's signal holds)."""
-    set_pdeathsig(sig)
+    not that pid any more, exit at once (status 1). Returns the expected parent pid.
+    Idempotent (the last call's signal holds).
+
+    Only for the runner's children: a service started by hand, under nohup or by compose
+    (TOATRACK_PARENT_PID unset) is left alone and None is returned."""
     want = os.environ.get(PARENT_PID_ENV)
     if not want:
         return None
@@ -175,6 +177,7 @@ def adopt_parent(sig: int = signal.SIGTERM) -> int | None:
         parent = int(want)
     except ValueError:
         return None
+    set_pdeathsig(sig)
     if os.getppid() != parent:
         sys.stderr.write(f"toatrack: parent process {parent} is gone: exiting\n")
         sys.stderr.flush()
@@ -281,7 +284,8 @@ class Service:
             getattr(args, "config", None), getattr(args, "lease_ms", 3000)))
         self._exit_timer: threading.Timer | None = None
         self._install_signals()
-        ParentWatch(self.stop, self._arm_exit_deadline, parent).start()
+        if parent is not None:  # started by the runner
+            ParentWatch(self.stop, self._arm_exit_deadline, parent).start()
 
     # -- lifecycle
     def _install_signals(self) -> None:
