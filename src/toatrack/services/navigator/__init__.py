@@ -13,9 +13,7 @@ class NavigatorCore:
 
     def __init__(self, sc: Scenario, run: str):
         self.run = run
-        self.nav = CubicNavigator(sc.navigation, sc.epoch_interval,
-                                  {k: m.max_speed for k, m in zip(sc.mobile_ids, sc.mobiles,
-                                                                  strict=True)})
+        self.nav = CubicNavigator.for_scenario(sc)
         self.last_epoch = -1
         self.window = messages.EPOCH_WINDOW
         self.start_epoch = 0  # the window's reference before any estimate (run_epoch)
