@@ -12,13 +12,7 @@ import math
 import sys
 from pathlib import Path
 
-
-def f(x, digits=3):
-    if x is None:
-        return "-"
-    if isinstance(x, float):
-        return f"{x:.{digits}f}"
-    return str(x)
+from toatrack.cli import _fmt as f
 
 
 def db(a, b):

@@ -262,6 +262,14 @@ class ConstantVelocityKF:
 # --------------------------------------------------------------------------- tracker
 
 
+def _absorb(flt: ConstantVelocityKF, fix: TdoaFix, vel_var: float) -> None:
+    """A good fix updates the filter, or starts it (velocity variance vel_var)."""
+    if flt.initialised:
+        flt.update(fix.position, fix.covariance)
+    else:
+        flt.initialise(fix.position, fix.covariance, vel_var=vel_var)
+
+
 class KalmanTracker(Estimator):
     """Classic TDOA fix + Kalman filter, for the target and for every mobile sensor."""
 
@@ -343,11 +351,7 @@ class KalmanTracker(Estimator):
         target_ok = fix.ok
         if fix.ok:
             n_toa += used
-            if tgt.initialised:
-                tgt.update(fix.position, fix.covariance)
-            else:
-                tgt.initialise(fix.position, fix.covariance,
-                               vel_var=self.initial_velocity_std**2)
+            _absorb(tgt, fix, self.initial_velocity_std**2)
         else:
             notes.append(f"target: {fix.detail}; predicted")
 
@@ -361,11 +365,7 @@ class KalmanTracker(Estimator):
             mfix, mused = self._fix(data, k, flt)
             if mfix.ok:
                 n_toa += mused
-                if flt.initialised:
-                    flt.update(mfix.position, mfix.covariance)
-                else:
-                    flt.initialise(mfix.position, mfix.covariance,
-                                   vel_var=self.initial_mobile_velocity_std**2)
+                _absorb(flt, mfix, self.initial_mobile_velocity_std**2)
             else:
                 mobile_predicted.append(k)
                 notes.append(f"{k}: {mfix.detail}; predicted")
