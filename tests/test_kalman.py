@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import pytest
+from scenes import scenario_3d
 
 from toatrack.estimators.base import TrackerSetup
 from toatrack.estimators.kalman import (
@@ -20,21 +19,12 @@ from toatrack.estimators.kalman import (
 )
 from toatrack.measurement import MeasurementModel
 from toatrack.model import STATUS_DEGRADED, STATUS_OK, STATUS_PREDICTED, TARGET_ID, EpochData
-from toatrack.scenario import load_scenario, parse_scenario
+from toatrack.scenario import load_scenario
 from toatrack.trajectories import Trajectory
 
 NOISE_FREE = ["noise.multipath_db=200", "noise.sensing_db=200"]
 
 
-def scenario_3d(overrides=()):
-    sc = load_scenario("example1")
-    raw = copy.deepcopy(sc.raw)
-    raw["dimension"] = 3
-    z = [0.0, 6.0, -4.0, 3.0, 8.0, -6.0, 2.0, 5.0, -3.0, 7.0, -8.0, 4.0, -1.0, 9.0, -5.0]
-    raw["anchors"]["positions"] = [p + [z[i]] for i, p in enumerate(raw["anchors"]["positions"])]
-    raw["target"]["start"] = raw["target"]["start"] + [1.5]
-    raw["mobiles"][0]["start"] = raw["mobiles"][0]["start"] + [0.0]
-    return parse_scenario(raw).with_overrides(list(overrides))
 
 
 def epoch(sc, model, j, mobile_pos):

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
 import pytest
+from scenes import scenario_3d
 from scipy import integrate, stats
 
 from toatrack import pcrb as P
@@ -17,22 +17,13 @@ from toatrack.estimators.kalman import (
     resolve_process_noise,
     target_fixes,
 )
-from toatrack.scenario import load_scenario, parse_scenario
+from toatrack.scenario import load_scenario
 from toatrack.trajectories import Trajectory
 
 SP = 10.0 ** (-16.0 / 20.0)  # example 1: 1/sigma_p^2 = 16 dB
 SS = 10.0 ** (-20.0 / 20.0)  # 1/sigma_s^2 = 20 dB
 
 
-def scenario_3d(overrides=()):
-    """example1 lifted to 3-D (anchors at varied heights)."""
-    raw = copy.deepcopy(load_scenario("example1").raw)
-    raw["dimension"] = 3
-    z = [0.0, 6.0, -4.0, 3.0, 8.0, -6.0, 2.0, 5.0, -3.0, 7.0, -8.0, 4.0, -1.0, 9.0, -5.0]
-    raw["anchors"]["positions"] = [p + [z[i]] for i, p in enumerate(raw["anchors"]["positions"])]
-    raw["target"]["start"] = raw["target"]["start"] + [1.5]
-    raw["mobiles"][0]["start"] = raw["mobiles"][0]["start"] + [0.0]
-    return parse_scenario(raw).with_overrides(list(overrides))
 
 
 @pytest.mark.parametrize("dim", [2, 3])
