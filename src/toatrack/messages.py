@@ -51,7 +51,8 @@ EMISSION = "truth"
 TOA = "toa"
 ESTIMATE = "estimate"
 COMMAND = "cmd"
-KINDS = (EMISSION, TOA, ESTIMATE, COMMAND)
+STATE = "state"  # fusion's track state (what a restarted fusion resumes from)
+KINDS = (EMISSION, TOA, ESTIMATE, COMMAND, STATE)
 
 # the payload's Zenoh encoding: the IANA media type of msgpack (zenoh 1.10 predefines none)
 # with a schema suffix naming the message kind (or "health") and the schema version
@@ -122,6 +123,13 @@ class Keys:
     def cmd_all(self) -> str:
         return f"{self.prefix}/cmd/**"
 
+    def state(self, target: str = model.TARGET_ID) -> str:
+        """Fusion's track state of `target` (only fusion publishes there)."""
+        return f"{self.prefix}/state/fusion/{target}"
+
+    def state_all(self) -> str:
+        return f"{self.prefix}/state/**"
+
     def health(self, service: str, ident: str | int) -> str:
         return f"{self.prefix}/health/{service}/{ident}"
 
@@ -135,10 +143,10 @@ class ParsedKey:
     """What a key says: its kind and the entity ids in it."""
 
     run: str
-    kind: str  # truth | toa | estimate | cmd | health
-    entity: str = ""  # truth: emitter; toa: receiver; estimate: target; cmd: mobile
+    kind: str  # truth | toa | estimate | cmd | state | health
+    entity: str = ""  # truth: emitter; toa: receiver; estimate, state: target; cmd: mobile
     emitter: str = ""  # toa only
-    service: str = ""  # health only
+    service: str = ""  # health, state (its publisher: "fusion")
     ident: str = ""  # health only
 
 
@@ -183,6 +191,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(run, kind, entity=_entity(*rest))
         if kind == "cmd" and len(rest) == 2 and rest[0] == "mobile":
             return ParsedKey(run, kind, entity=_entity(*rest))
+        if kind == STATE and len(rest) == 3 and rest[:2] == ["fusion", "target"]:
+            return ParsedKey(run, kind, entity=_entity(*rest[1:]), service=rest[0])
         if kind == "health" and len(rest) == 2:
             return ParsedKey(run, kind, service=rest[0], ident=rest[1])
     except ValueError:
@@ -202,6 +212,11 @@ Covariance = Annotated[list[Vector], Meta(
     min_length=2, max_length=3,
     description=f"m x m covariance (m^2), row by row: symmetric to {COV_SYMMETRY_RTOL:g} of "
                 "its largest entry, non-negative diagonal")]
+JointCovariance = Annotated[list[Annotated[list[Finite], Meta(min_length=4, max_length=6)]], Meta(
+    min_length=4, max_length=6,
+    description="2m x 2m covariance of [position, velocity] (m^2, m^2/s, m^2/s^2), row by "
+                f"row: symmetric to {COV_SYMMETRY_RTOL:g} of its largest entry, non-negative "
+                "diagonal")]
 Count = Annotated[int, Meta(ge=0)]
 RunId = Annotated[str, Meta(pattern=RUN_ID_RE.pattern)]
 Epoch = Annotated[int, Meta(ge=0, lt=MAX_EPOCH)]
@@ -468,7 +483,46 @@ class CommandMsg(_Message):
                                      mode=self.mode, range_estimate=self.range_estimate)
 
 
-Message = Emission | Toa | EstimateMsg | CommandMsg
+class TrackStateMsg(_Message):
+    """Fusion's track of one target after an epoch (estimators/base.py TrackState): what a
+    fusion restarted mid-run resumes from. Only fusion publishes it (the access policy),
+    on toatrack/<run>/state/fusion/<target>; the run's store serves the newest."""
+
+    target: Annotated[TargetId, Meta(description="the target tracked")]
+    estimator: Annotated[str, Meta(description="the estimator whose state it is ('extra' "
+                                               "is its own)")]
+    position: Annotated[Vector | None, Meta(
+        description="the target's position (m); null before the estimator has a track")]
+    velocity: Annotated[Vector | None, Meta(description="the target's velocity (m/s)")]
+    covariance: Annotated[JointCovariance | None, Meta(
+        description="joint covariance of [position, velocity]; null if the estimator "
+                    "states none")]
+    mobiles: Annotated[dict[MobileId, Vector], Meta(
+        description="each mobile sensor's tracked position (m)")]
+    mobiles_cov: Annotated[dict[MobileId, Covariance], Meta(
+        description="covariance of each mobile sensor's position")]
+    sent: Sent = 0.0
+    extra: Annotated[dict[str, Any], Meta(
+        description="what only that estimator reads (link averages, flagged links, its "
+                    "full state...): plain msgpack values")] = msgspec.field(
+        default_factory=dict)
+
+    kind: ClassVar[str] = STATE
+    owner: ClassVar[str] = "target"
+
+    def _check(self, dim: int | None) -> None:
+        super()._check(dim)
+        c = self.covariance
+        if c is None:
+            return
+        m = dim if dim is not None else len(self.position) if self.position else len(c) / 2
+        want = 2 * m
+        if len(c) != want or {len(row) for row in c} != {want}:
+            raise InvalidMessage("wrong-dimension", f"covariance is not {want} x {want}")
+        _check_covariance("covariance", c)
+
+
+Message = Emission | Toa | EstimateMsg | CommandMsg | TrackStateMsg
 MESSAGE_TYPES: dict[str, type[Message]] = {cls.kind: cls for cls in get_args(Message)}
 # (field, a map of them, m x m) of each message's Vector and Covariance fields
 _SHAPED: dict[type, tuple[tuple[str, bool, bool], ...]] = {

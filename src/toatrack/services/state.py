@@ -10,8 +10,10 @@ the Zenoh callback threads: a busy recording thread does not delay a reply). A s
 (re)started mid-run asks it (`fetch`):
 
   * a mobile: its own last emission (`truth/mobile/<k>`): where its vehicle stands;
-  * fusion: the last estimate, the commands, and every TOA sample since that estimate
-    (`?since=<epoch>`): it estimates the epochs it missed, in order, from its last track.
+  * fusion: its last track state (`state/fusion/<target>`, else the last estimate), the
+    commands, and every TOA sample since (`?since=<epoch>`): it estimates the epochs it
+    missed, in order, from its last track; the same samples fill any gap of a running
+    fusion (a stall, a cut link).
 
 When the recorder is down too (a double fault), nothing answers and the service starts
 cold (fusion then gates its statuses until its track agrees with prior-free fixes).
@@ -29,7 +31,9 @@ from .. import messages
 # what is kept per key: every TOA (fusion's catch-up), the estimates and commands (fusion's
 # track), the mobiles' emissions (their position); the target's truth is not served (fusion
 # must never read truth, and the target does not restart)
-KEPT = (messages.TOA, messages.ESTIMATE, messages.COMMAND, messages.EMISSION)
+# (the fusion branch adds its track state: the newest one per target is what a restarted
+# fusion resumes from)
+KEPT = (messages.TOA, messages.ESTIMATE, messages.COMMAND, messages.EMISSION, messages.STATE)
 DEPTH = messages.EPOCH_WINDOW  # epochs kept per key: a catch-up never reaches further back
 SINCE = "since"  # selector parameter: every kept message with epoch >= since
 
@@ -37,7 +41,8 @@ SINCE = "since"  # selector parameter: every kept message with epoch >= since
 def served_keys(keys: messages.Keys) -> list[str]:
     """The key expressions the store answers on (its queryables)."""
     p = keys.prefix
-    return [f"{p}/toa/**", f"{p}/estimate/**", f"{p}/cmd/**", f"{p}/truth/mobile/*"]
+    return [f"{p}/toa/**", f"{p}/estimate/**", f"{p}/cmd/**", f"{p}/truth/mobile/*",
+            f"{p}/state/**"]
 
 
 class RecentStore:

@@ -72,10 +72,12 @@ ROLES: dict[str, Role] = {
     # the recorder also keeps the run's recent state for services restarted mid-run
     # (services/state.py): it answers gets on the keys of what it keeps
     "recorder": Role(subscribes=("**",), liveliness_subscribes=("health/**",),
-                     serves=("toa/**", "estimate/**", "cmd/**", "truth/mobile/*"),
+                     serves=("toa/**", "estimate/**", "cmd/**", "truth/mobile/*",
+                             "state/**"),
                      after=("router",)),
-    "fusion": Role(publishes=("estimate/**",), subscribes=("toa/**", "cmd/**"),
-                   queries=("health/**", "estimate/**", "cmd/**", "toa/**"),
+    # fusion alone publishes its track state (what a restarted fusion resumes from)
+    "fusion": Role(publishes=("estimate/**", "state/fusion/**"), subscribes=("toa/**", "cmd/**"),
+                   queries=("health/**", "estimate/**", "cmd/**", "toa/**", "state/**"),
                    liveliness_subscribes=("health/anchor/**",), after=("recorder",)),
     "navigator": Role(publishes=("cmd/**",), subscribes=("estimate/**",),
                       after=("fusion",)),
