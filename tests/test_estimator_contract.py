@@ -8,16 +8,22 @@ estimator (built in or a plug-in) is checked by this file without a line of its 
     bad samples            NaN, duplicate and wrong-dimension samples are counted, never raised
     reset / seed           a reused estimator equals a fresh one; a stochastic one depends on
                            the seed only
+    resume                 a fresh estimator resumed from an exported TrackState (through the
+                           wire) goes on as the original (exactly, or within its covariance)
 """
 
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
-from toatrack.estimators import for_scenario, get, names
+from toatrack import messages
+from toatrack.estimators import for_scenario, get, infos, names
+from toatrack.estimators.base import TrackState
 from toatrack.measurement import MeasurementModel
 from toatrack.model import TARGET_ID, EpochData, ToaSample
 from toatrack.scenario import load_scenario, parse_scenario
@@ -143,3 +149,104 @@ def test_reset_and_seed_determinism(name):
         other = for_scenario(resolve_study(sc, [name]), name)
         t = simulate_run(resolve_study(sc, [name]), name, seed=5, estimator=other)
         np.testing.assert_array_equal(t.est_target, first.est_target)
+
+
+# --------------------------------------------------------------------------- resume
+
+BUILT_IN = {i.name for i in infos() if i.factory.__module__.startswith("toatrack.")}
+RESUME_AT = 6
+
+
+def _wire(state, dim):
+    """The state through fusion's wire message and back (what a restarted fusion gets)."""
+    from toatrack.services.fusion.track import state_from_message, state_message
+
+    payload = messages.encode(state_message("r", state))
+    return state_from_message(messages.decode_sample(messages.Keys("r").state(state.target),
+                                                     payload, "r", dim))
+
+
+def _run_to(sc, name, epochs, seed):
+    est = for_scenario(resolve_study(sc, [name]), name)
+    est.reset(seed)
+    for data, expected in epochs:
+        est.step(data, {}, expected)
+    return est
+
+
+@pytest.mark.parametrize("gap", [0, 3])
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_resumed_estimator_continues_as_the_original(name, gap):
+    """A fresh estimator resumed from the original's exported state (through the wire
+    message) goes on as the original: exactly where it is deterministic, within the stated
+    covariance where it is not (pf draws a new cloud from the state's Gaussians). With a
+    gap (a fusion down for `gap` epochs whose samples nobody kept) both skip them."""
+    sc = resolve_study(scenario(), [name])
+    epochs = list(_epochs(sc, seed=3))
+    a = _run_to(sc, name, epochs[:RESUME_AT], 3)
+    state = a.export_state()
+    if state is None:
+        assert name not in BUILT_IN, f"{name} exports no track state"
+        pytest.skip(f"{name} cannot hand its track over")
+    assert state.epoch == RESUME_AT - 1 and state.position is not None
+    b = for_scenario(sc, name)
+    b.reset(3)
+    b.resume(_wire(state, sc.dimension))
+    m = sc.dimension
+    for data, expected in epochs[RESUME_AT + gap:]:
+        ea, eb = a.step(data, {}, expected), b.step(data, {}, expected)
+        assert eb.status == ea.status, (data.epoch, ea.detail, eb.detail)
+        if not get(name).stochastic:
+            np.testing.assert_allclose(eb.position, ea.position, rtol=0, atol=1e-9)
+            for k in ea.mobiles:
+                np.testing.assert_allclose(eb.mobiles[k], ea.mobiles[k], rtol=0, atol=1e-9)
+            continue
+        # the difference against both estimates' stated covariance: chi-square(m) 99.9 %
+        d = np.asarray(eb.position) - np.asarray(ea.position)
+        cov = np.asarray(ea.position_cov) + np.asarray(eb.position_cov)
+        assert float(d @ np.linalg.solve(cov, d)) < chi2.ppf(0.999, m), (data.epoch, d)
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_resume_from_another_estimators_state(name):
+    """Resumed from another estimator's state (its generic part only: position, velocity,
+    covariance, mobiles) three epochs on: no worse than starting cold there (RMSE within
+    1.2x + 0.2 m of a cold start's over the remaining epochs)."""
+    sc = resolve_study(scenario(), [name, "kalman", "map"])
+    epochs = list(_epochs(sc, seed=4))
+    world = World(sc)
+    source = "kalman" if name != "kalman" else "map"
+    state = _run_to(sc, source, epochs[:RESUME_AT], 4).export_state()
+    b = for_scenario(sc, name)
+    b.reset(4)
+    if b.export_state() is None:
+        pytest.skip(f"{name} cannot take a track over")
+    b.resume(_wire(state, sc.dimension))
+    cold = for_scenario(sc, name)
+    cold.reset(4)
+
+    def err(est, data, expected):
+        out = est.step(data, {}, expected)
+        return float(np.linalg.norm(out.position - world.target_state(data.epoch)[0]))
+
+    e_b, e_cold = [], []
+    for data, expected in epochs[RESUME_AT + 3:]:
+        e_b.append(err(b, data, expected))
+        e_cold.append(err(cold, data, expected))
+    rmse_b, rmse_cold = (float(np.sqrt(np.mean(np.square(e)))) for e in (e_b, e_cold))
+    assert rmse_b <= 1.2 * rmse_cold + 0.2, (source, rmse_b, rmse_cold, e_b)
+
+
+def test_a_state_that_does_not_fit_is_refused():
+    """A state of another dimension or with non-finite numbers raises ValueError (fusion
+    then starts cold), never runs on garbage."""
+    sc = resolve_study(scenario(), ["map"])
+    for name in sorted(BUILT_IN):
+        est = for_scenario(resolve_study(sc, [name]), name)
+        est.reset(0)
+        bad = TrackState(epoch=3, estimator="other", position=[0.0, 0.0, 0.0],
+                         velocity=[0.0, 0.0, 0.0])
+        with pytest.raises(ValueError):
+            est.resume(bad)
+        with pytest.raises(ValueError):
+            est.resume(TrackState(epoch=3, estimator="other", position=[math.nan, 0.0]))

@@ -6,6 +6,12 @@ sensors executed over the previous epoch (known inputs for their prediction), an
 returns an Estimate of the target and of every mobile sensor. Its prior (last estimate,
 velocity, prediction box) is its own state. The offline simulator and the fusion service
 call it the same way.
+
+A track can be handed over: `export_state()` after an epoch gives a `TrackState` (plain
+msgpack-able values: fusion publishes it each epoch) and `resume(state)` on a fresh
+estimator of the same setup goes on from it, as the original would have (exactly where the
+estimator is deterministic, within its stated covariance where it is not). A restarted
+fusion resumes its predecessor's track this way (services/fusion).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from ..model import (
@@ -75,8 +82,55 @@ class TrackerSetup:
                                       for k, m in zip(ids, sc.mobiles, strict=True)})
 
 
+Vec = list[float]
+Mat = list[list[float]]
+
+
+class TrackState(msgspec.Struct, kw_only=True):
+    """One estimator's track after epoch `epoch`: what a successor needs to go on from it.
+
+    The generic part (any estimator can start from it): the target's `position`,
+    `velocity` and their joint covariance `covariance` ([y, v], 2m x 2m; None when the
+    estimator states none), each mobile's position (`mobiles`) and covariance
+    (`mobiles_cov`). `position` is None before the estimator has a target track. `extra`
+    holds what only `estimator` itself reads (link averages, flagged links, the full
+    state, its SDP's track...), as plain msgpack-able values (lists, dicts of str,
+    numbers, strings, bools, None)."""
+
+    epoch: int
+    target: str = TARGET_ID
+    estimator: str = ""
+    position: Vec | None = None
+    velocity: Vec | None = None
+    covariance: Mat | None = None
+    mobiles: dict[str, Vec] = msgspec.field(default_factory=dict)
+    mobiles_cov: dict[str, Mat] = msgspec.field(default_factory=dict)
+    extra: dict[str, Any] = msgspec.field(default_factory=dict)
+
+
+def vec(x: Any) -> Vec:
+    """An array as a list of Python floats (exact: float64 round-trips through msgpack)."""
+    return [float(v) for v in np.asarray(x, dtype=float).ravel()]
+
+
+def mat(x: Any) -> Mat:
+    return [[float(v) for v in row] for row in np.atleast_2d(np.asarray(x, dtype=float))]
+
+
+def array(x: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """A state value back as a float array; ValueError if it is not finite or not `shape`
+    (a resume refuses a state it cannot use rather than run on garbage)."""
+    a = np.array(x, dtype=float)
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"track state: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("track state: non-finite values")
+    return a
+
+
 class Estimator(ABC):
-    """Base class: subclasses implement `step`."""
+    """Base class: subclasses implement `step` and `reset`, and `export_state` /
+    `resume` if their track can be handed over (see the module docstring)."""
 
     name: str = "?"
 
@@ -98,3 +152,13 @@ class Estimator(ABC):
         """Forget all state (start of a new run). `seed` is the run's seed: a stochastic
         estimator derives its random numbers from it (and the epoch), so it stays paired
         across Monte Carlo runs and exact between the simulator and fusion."""
+
+    def export_state(self) -> TrackState | None:
+        """The track after the last `step` (None: this estimator cannot hand it over)."""
+        return None
+
+    def resume(self, state: TrackState) -> None:
+        """Go on from `state` (exported by an estimator of the same setup) at the next
+        `step`; raise ValueError for a state it cannot use (the caller starts cold). Call
+        it on a freshly `reset` estimator."""
+        raise NotImplementedError(f"{self.name} cannot resume a track")

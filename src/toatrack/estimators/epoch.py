@@ -121,6 +121,15 @@ class EpochPreparer:
     def reset(self) -> None:
         self._last_epoch = None
 
+    @property
+    def last_epoch(self) -> int | None:
+        """The epoch prepared last (None after a reset)."""
+        return self._last_epoch
+
+    def resume(self, last_epoch: int | None) -> None:
+        """Go on after `last_epoch` (a resumed track): the next dt is counted from it."""
+        self._last_epoch = None if last_epoch is None or last_epoch < 0 else int(last_epoch)
+
     def prepare(self, data: EpochData, expected: Iterable[str] | None = None
                 ) -> PreparedEpoch:
         tgt = self.target

@@ -73,7 +73,7 @@ from ..model import (
     ToaSample,
     anchor_id,
 )
-from .base import Estimator, TrackerSetup, epoch_status
+from .base import Estimator, TrackerSetup, TrackState, array, epoch_status, mat, vec
 from .epoch import EpochPreparer, PreparedEpoch
 from .registry import EstimatorInfo
 
@@ -327,6 +327,49 @@ class KalmanTracker(Estimator):
             self._mobiles[k] = f
         self._prep = EpochPreparer.for_setup(self.setup)
         self._sigma2: dict[str, float] = {}  # last residual variance per emitter (fallback)
+
+    def export_state(self) -> TrackState:
+        """Both filters' means and covariances, and each emitter's residual variance:
+        a resume is exact."""
+        m, tgt = self.setup.dimension, self._target
+        last = self._prep.last_epoch
+        filters = {k: {"x": vec(f.x), "P": mat(f.P), "initialised": f.initialised}
+                   for k, f in self._mobiles.items()}
+        on = {k: f for k, f in self._mobiles.items() if f.initialised}
+        return TrackState(
+            epoch=-1 if last is None else last, target=self.setup.target or TARGET_ID,
+            estimator=self.name, position=vec(tgt.x[:m]) if tgt.initialised else None,
+            velocity=vec(tgt.x[m:]) if tgt.initialised else None,
+            covariance=mat(tgt.P) if tgt.initialised else None,
+            mobiles={k: vec(f.x[:m]) for k, f in on.items()},
+            mobiles_cov={k: mat(f.P[:m, :m]) for k, f in on.items()},
+            extra={"mobile_filters": filters, "sigma2": dict(self._sigma2)})
+
+    def resume(self, state: TrackState) -> None:
+        """Go on from `state`: exactly from a kalman state, else from its generic part
+        (a missing covariance: the fix-variance scale of a start)."""
+        m = self.setup.dimension
+        if state.position is not None:
+            y = array(state.position, (m,))
+            v = np.zeros(m) if state.velocity is None else array(state.velocity, (m,))
+            P = (array(state.covariance, (2 * m, 2 * m)) if state.covariance is not None
+                 else np.diag([1.0] * m + [self.initial_velocity_std ** 2] * m))
+            self._target.initialise(y, np.eye(m))
+            self._target.x, self._target.P = np.concatenate([y, v]), P
+        mine = state.extra.get("mobile_filters") if state.estimator == self.name else None
+        for k, flt in self._mobiles.items():
+            if mine and k in mine:
+                f = mine[k]
+                flt.x, flt.P = array(f["x"], (2 * m,)), array(f["P"], (2 * m, 2 * m))
+                flt.initialised = bool(f["initialised"])
+            elif k in state.mobiles:
+                cov = (array(state.mobiles_cov[k], (m, m)) if k in state.mobiles_cov
+                       else self.initial_mobile_position_std ** 2 * np.eye(m))
+                flt.initialise(array(state.mobiles[k], (m,)), cov,
+                               vel_var=self.initial_mobile_velocity_std ** 2)
+        if state.estimator == self.name:
+            self._sigma2 = {str(k): float(v) for k, v in state.extra.get("sigma2", {}).items()}
+        self._prep.resume(state.epoch)
 
     # ---------------------------------------------------------------- helpers
 

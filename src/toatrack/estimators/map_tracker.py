@@ -60,7 +60,7 @@ import numpy as np
 from scipy import stats
 
 from ..model import EpochData, Estimate
-from .base import Estimator, TrackerSetup, epoch_status
+from .base import Estimator, TrackerSetup, TrackState, array, epoch_status, mat, vec
 from .epoch import EpochPreparer, PreparedEpoch
 from .kalman import cv_model, tdoa_fix
 from .likelihood import likelihood_for
@@ -239,6 +239,52 @@ class MapTracker(Estimator):
     def flagged_links(self) -> set[tuple[str, str]]:
         """(receiver, emitter) links the detector currently leaves out."""
         return set(self._flagged)
+
+    def export_state(self) -> TrackState:
+        """The track after the last step; `extra` holds the whole state (so a resume is
+        exact): x, P, the link averages and flags, the SDP anchor's own track."""
+        m, vc = self.m, self.vc
+        idx = np.r_[0:m, vc:vc + m]
+        mob = {mid: self.slot_col[k + 1] for k, mid in enumerate(self.mids)}
+        last = self._prep.last_epoch
+        return TrackState(
+            epoch=-1 if last is None else last, target=self.setup.target, estimator=self.name,
+            position=vec(self.x[:m]) if self.has_target else None,
+            velocity=vec(self.x[vc:]) if self.has_target else None,
+            covariance=mat(self.P[np.ix_(idx, idx)]) if self.has_target else None,
+            mobiles={k: vec(self.x[c:c + m]) for k, c in mob.items()},
+            mobiles_cov={k: mat(self.P[c:c + m, c:c + m]) for k, c in mob.items()},
+            extra={"x": vec(self.x), "P": mat(self.P), "has_target": self.has_target,
+                   "links": [[r, e, float(v)] for (r, e), v in self._link.items()],
+                   "flagged": sorted([r, e] for r, e in self._flagged),
+                   "sdp": msgspec.structs.asdict(self._sdp.export_state())})
+
+    def resume(self, state: TrackState) -> None:
+        """Go on from `state`: exactly from a map state (its `extra`), else from the
+        generic part (position, velocity, covariance, mobiles; the rest as at a start)."""
+        m, vc, S, ex = self.m, self.vc, self.settings, state.extra
+        if state.estimator == self.name and "x" in ex:
+            x, P = array(ex["x"], (self.ns,)), array(ex["P"], (self.ns, self.ns))
+            links = {(str(r), str(e)): float(v) for r, e, v in ex.get("links", [])}
+            flagged = {(str(r), str(e)) for r, e in ex.get("flagged", [])}
+            self._sdp.resume(msgspec.convert(ex["sdp"], TrackState))
+            self.x, self.P, self.has_target = x, P, bool(ex["has_target"])
+            self._link, self._flagged = links, flagged
+        else:
+            for k, mid in enumerate(self.mids):
+                c = self.slot_col[k + 1]
+                if mid in state.mobiles:
+                    self.x[c:c + m] = array(state.mobiles[mid], (m,))
+                if mid in state.mobiles_cov:
+                    self.P[c:c + m, c:c + m] = array(state.mobiles_cov[mid], (m, m))
+            if state.position is not None:
+                v = None if state.velocity is None else array(state.velocity, (m,))
+                self._start_target(array(state.position, (m,)), S.initial_position_std, v)
+                if state.covariance is not None:
+                    idx = np.r_[0:m, vc:vc + m]
+                    self.P[np.ix_(idx, idx)] = array(state.covariance, (2 * m, 2 * m))
+            self._sdp.resume(state)
+        self._prep.resume(state.epoch)
 
     def start_track(self, position, position_std: float = 0.5, velocity=None,
                     velocity_std: float | None = None) -> None:

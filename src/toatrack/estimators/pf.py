@@ -49,7 +49,7 @@ import numpy as np
 from scipy import special
 
 from ..model import EpochData, Estimate
-from .base import Estimator, TrackerSetup, epoch_status
+from .base import Estimator, TrackerSetup, TrackState, array, epoch_status, mat, vec
 from .epoch import EpochPreparer
 from .kalman import cv_model
 from .registry import EstimatorInfo
@@ -244,6 +244,14 @@ def _systematic(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.searchsorted(c, (rng.random() + np.arange(n)) / n)
 
 
+def _draw(rng: np.random.Generator, mean: np.ndarray, cov: np.ndarray, n: int) -> np.ndarray:
+    """n draws of N(mean, cov), cov only positive semi-definite (a mobile moved exactly as
+    commanded has none): through its eigen-decomposition, negative rounding clipped."""
+    lam, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    root = vecs * np.sqrt(np.clip(lam, 0.0, None))
+    return mean[None] + rng.standard_normal((n, len(mean))) @ root.T
+
+
 def _weighted_cov(x: np.ndarray, w: np.ndarray, mean: np.ndarray) -> np.ndarray:
     d = x - mean
     c = (d * w[:, None]).T @ d
@@ -301,6 +309,55 @@ class ParticleFilter(Estimator):
         self._outside = 0  # epochs in a row with the SDP fix outside the gate
         self._prep.reset()
         self._sdp.reset(seed)
+
+    def export_state(self) -> TrackState:
+        """The cloud as a Gaussian (weighted mean and joint covariance of [y, v], each
+        mobile's): a resume draws a new cloud from it (the particles would not fit a
+        message), so it goes on within the stated covariance, not exactly."""
+        w, m = self._w, self.setup.dimension
+        mean_z = {k: w @ z for k, z in self._z.items()}
+        last = self._prep.last_epoch
+        out = TrackState(epoch=-1 if last is None else last, target=self.setup.target,
+                         estimator=self.name, mobiles={k: vec(z) for k, z in mean_z.items()},
+                         mobiles_cov={k: mat(_weighted_cov(self._z[k], w, mean_z[k]))
+                                      for k in mean_z},
+                         extra={"seed": self._seed, "outside": self._outside,
+                                "sdp": msgspec.structs.asdict(self._sdp.export_state())})
+        if self._y is not None:
+            yv = np.hstack([self._y, self._v])
+            mu = w @ yv
+            out.position, out.velocity = vec(mu[:m]), vec(mu[m:])
+            out.covariance = mat(_weighted_cov(yv, w, mu))
+        return out
+
+    def resume(self, state: TrackState) -> None:
+        """A new cloud drawn from the state's Gaussians (keyed by the seed and the state's
+        epoch, so a resume is reproducible); no covariance: the initial spread."""
+        S, st = self.settings, self.setup
+        n, m = S.particles, st.dimension
+        ex = state.extra if state.estimator == self.name else {}
+        self._seed = int(ex.get("seed", self._seed))
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [self._seed, max(int(state.epoch), 0), _STREAM, 1]))
+        if state.position is not None:
+            mu = np.concatenate([array(state.position, (m,)), np.zeros(m)
+                                 if state.velocity is None else array(state.velocity, (m,))])
+            cov = (array(state.covariance, (2 * m, 2 * m)) if state.covariance is not None
+                   else np.diag([S.initial_spread ** 2] * m + [S.initial_velocity_std ** 2] * m))
+            yv = _draw(rng, mu, cov, n)
+            self._y, self._v = yv[:, :m], yv[:, m:]
+        for k in st.mobile_ids:
+            if k in state.mobiles:
+                cov = (array(state.mobiles_cov[k], (m, m)) if k in state.mobiles_cov
+                       else np.zeros((m, m)))
+                self._z[k] = _draw(rng, array(state.mobiles[k], (m,)), cov, n)
+        self._w = np.full(n, 1.0 / n)
+        self._outside = int(ex.get("outside", 0))
+        if "sdp" in ex:
+            self._sdp.resume(msgspec.convert(ex["sdp"], TrackState))
+        else:
+            self._sdp.resume(state)
+        self._prep.resume(state.epoch)
 
     def _rng(self, epoch: int) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence([self._seed, int(epoch), _STREAM]))

@@ -89,7 +89,7 @@ from ..model import (
     EpochData,
     Estimate,
 )
-from .base import Estimator, TrackerSetup, epoch_status
+from .base import Estimator, TrackerSetup, TrackState, array, epoch_status, vec
 from .epoch import EpochPreparer
 from .registry import EstimatorInfo
 from .sdp_problem import Block, Problem
@@ -215,6 +215,25 @@ class SdpTracker(Estimator):
         for k, z in (mobiles or {}).items():
             if k in self._z:
                 self._z[k] = np.asarray(z, float).copy()
+
+    def export_state(self) -> TrackState:
+        """The track (exact: the built problems hold no state)."""
+        last = self._prep.last_epoch
+        return TrackState(epoch=-1 if last is None else last, target=self.setup.target,
+                          estimator=self.name,
+                          position=None if self._y is None else vec(self._y),
+                          velocity=vec(self._v),
+                          mobiles={k: vec(z) for k, z in self._z.items()})
+
+    def resume(self, state: TrackState) -> None:
+        """Go on from `state` (any estimator's: only its generic part is read)."""
+        m = self.setup.dimension
+        y = None if state.position is None else array(state.position, (m,))
+        v = np.zeros(m) if state.velocity is None or y is None else array(state.velocity, (m,))
+        z = {k: array(p, (m,)) for k, p in state.mobiles.items() if k in self._z}
+        self._y, self._v = y, v
+        self._z.update(z)
+        self._prep.resume(state.epoch)
 
     @property
     def n_compiled(self) -> int:
