@@ -450,26 +450,54 @@ def test_restart_gate_holds_ok_until_the_track_agrees(sc):
     assert not gate.open and "mobile/0" in reinit
 
 
-def test_fusion_resume_goes_on_from_the_last_estimate(sc):
-    """Resumed from epoch 5's estimate (and the commands), fusion's epoch 6.. equal those of
-    the fusion that never stopped: the restart is invisible in the track."""
+@pytest.mark.parametrize("name", ["wmma", "map"])
+def test_fusion_resume_goes_on_from_the_track_state(sc, name):
+    """Resumed from epoch 5's exported track state (and the commands), fusion's epochs
+    6.. equal those of the fusion that never stopped: the restart is invisible in the
+    track. From the last estimate only (the store kept no state), the SDP, whose state is
+    its estimate, is as exact."""
     from toatrack.estimators import for_scenario
+    from toatrack.services.fusion import state_of_estimate
     from toatrack.simulator import simulate_run
 
-    trace = simulate_run(sc, "wmma", seed=sc.seed, epochs=12)
-    seen = _offline_epochs(sc)
-    core = FusionCore(for_scenario(sc, "wmma"), sc.epoch_interval, sc.mobile_ids,
-                      max_speeds={"mobile/0": sc.mobiles[0].max_speed})
-    last = messages.EstimateMsg.from_estimate("r", trace.estimates[5], 0.0)
+    states, seen = {}, []
+    est_off = for_scenario(sc, name)
+
+    def observe(d, e):
+        states[d.epoch] = est_off.export_state()
+        seen.append((d, e))
+
+    trace = simulate_run(sc, name, seed=sc.seed, epochs=12, estimator=est_off, observe=observe)
     cmds = [messages.CommandMsg("r", j, "mobile/0", list(c["mobile/0"].velocity), 0.0, 0.0,
                                 "capture", 0.0, 0.0)
             for j, c in enumerate(trace.commands) if "mobile/0" in c]
-    core.resume(last, cmds, 9, sc.signal_speed, sc.dimension)
-    for data, _ in seen[6:12]:
-        est = core.estimate(_closed(data, sc))
-        off = trace.estimates[data.epoch]
-        np.testing.assert_allclose(est.position, off.position, atol=1e-3)
-        np.testing.assert_allclose(est.mobiles["mobile/0"], off.mobiles["mobile/0"], atol=1e-3)
+    last = messages.EstimateMsg.from_estimate("r", trace.estimates[5], 0.0)
+    for state, exact in [(states[5], True), (state_of_estimate(last), False)]:
+        if not exact and name != "wmma":
+            continue
+        estimator = for_scenario(sc, name)
+        estimator.reset(sc.seed)
+        core = FusionCore(estimator, sc.epoch_interval, sc.mobile_ids,
+                          max_speeds={"mobile/0": sc.mobiles[0].max_speed}, seed=sc.seed)
+        assert core.resume(state, cmds, 9, exact=exact) is None
+        for data, _ in seen[6:12]:
+            est = core.estimate(_closed(data, sc))
+            off = trace.estimates[data.epoch]
+            np.testing.assert_allclose(est.position, off.position, atol=1e-6)
+            np.testing.assert_allclose(est.mobiles["mobile/0"], off.mobiles["mobile/0"],
+                                       atol=1e-6)
+
+
+def test_a_state_fusion_cannot_use_starts_it_cold(sc):
+    """A track state of the wrong shape (another run's, a bug): resume says why and the
+    core starts cold, gated; it never runs on it."""
+    from toatrack.estimators import for_scenario
+    from toatrack.estimators.base import TrackState
+
+    core = FusionCore(for_scenario(sc, "map"), sc.epoch_interval, sc.mobile_ids, seed=sc.seed)
+    why = core.resume(TrackState(epoch=4, estimator="map", position=[0.0, 0.0, 0.0]), [], 9)
+    assert why and "could not be resumed" in why
+    assert core.gate is not None and core.gate.how == "started cold"
 
 
 def test_recent_store_keeps_the_newest_per_key_and_serves_since():

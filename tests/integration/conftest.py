@@ -15,6 +15,11 @@ import pytest
 
 from toatrack.launch import Runner
 
+# Example 1's tuned Kalman process noise (what kalman.tune_process_noise finds for it):
+# given as an override, fusion skips the search at start (3+ CPU s, minutes on a loaded
+# 2-core host; the lean branch removes it, issue 17.2) and runs the very same settings
+KALMAN_TUNED = ["estimator.kalman.process_noise=0.012115276586285889"]
+
 
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -1,10 +1,11 @@
 """Restarts into a correct state (issue 7 item 4): fusion and a mobile SIGKILLed mid-run
 and restarted by the runner's supervision, with real processes and Zenoh on loopback.
 
-A restarted fusion takes its last estimate, the commands and the missed epochs' samples
-from the run's store (the recorder, services/state.py), estimates those epochs in order
-and gates its statuses until the track agrees with prior-free fixes; a restarted mobile
-resumes from its last emission instead of its start."""
+A restarted fusion takes its predecessor's track state, the commands and the missed epochs'
+samples from the run's store (the recorder, services/state.py), resumes the estimator
+from that state, estimates those epochs in order and gates its statuses until the track
+agrees with prior-free fixes; a restarted mobile resumes from its last emission instead
+of its start."""
 
 from __future__ import annotations
 
@@ -17,9 +18,10 @@ import time
 
 import pytest
 
+from toatrack.estimators import default_name
 from toatrack.model import TARGET_ID
 
-from .conftest import log_of
+from .conftest import KALMAN_TUNED, log_of
 
 pytestmark = pytest.mark.integration
 
@@ -51,20 +53,31 @@ def errors(r, emitter: str, ok_only: bool = True) -> dict[int, float]:
 
 
 def test_fusion_killed_resumes_its_track(make_runner):
-    epochs = 60
+    """The default tracker in the default (secure) mode: the restarted fusion resumes the
+    track state its predecessor published (services/fusion/track.py), estimates the epochs
+    it missed from the samples the store kept, and goes on as if nothing had happened: no
+    epoch without an estimate, at most 3 degraded after it is back, no "ok" estimate more
+    than 3 sigma off (issue 15.1)."""
+    epochs = 80
     r = make_runner(scenario="example1", run_id="kill-fusion", speed=5.0, epochs=epochs,
-                    estimator="wmma", anchor_args=["--jitter", "none"])
+                    secure=True, anchor_args=["--jitter", "none"], overrides=KALMAN_TUNED)
+    assert r.estimator == default_name()
     assert r.start(), log_of(r)
     box: dict = {}
     killer = kill_when(r, "fusion", 15, box)
     done = r.wait_done()
+    status = r.query_fusion()
     killer.join(5)
     r.shutdown()
     assert done, (r.failure, log_of(r))
     k = box["epoch"]
     assert r.children["fusion"].restarts == 1, log_of(r)
+    back = next(i["back_at_epoch"] for i in r.incidents if i.get("process") == "fusion"
+                and "back_at_epoch" in i)
     missing = [j for j in range(epochs) if j not in r.estimates]
-    assert len(missing) <= 3, (missing, log_of(r))
+    assert not missing, (missing, log_of(r))
+    degraded = [j for j in range(back, epochs) if r.estimates[j].status != "ok"]
+    assert len(degraded) <= 3, ({j: r.estimates[j].detail for j in degraded}, log_of(r))
     for emitter in (TARGET_ID, "mobile/0"):
         err = errors(r, emitter)
         before = [v for j, v in err.items() if j < k]
@@ -74,11 +87,11 @@ def test_fusion_killed_resumes_its_track(make_runner):
         worst = max(after.values())
         assert worst <= 3 * sigma, (emitter, sigma, {j: round(v, 2) for j, v in after.items()
                                                     if v > 3 * sigma})
-    # the statuses were gated after the restart, and the gate opened
-    gated = [j for j, e in r.estimates.items() if "checking the track" in (e.detail or "")]
-    assert gated and min(gated) >= k - 8, (k, gated)
-    assert any(e.status == "ok" for j, e in r.estimates.items() if j > max(gated))
-    assert "resuming from the estimate of epoch" in log_of(r)
+    # it resumed the exported state (not a cold start, not the last estimate), the missed
+    # epochs came from the store, and the gate it opened passed
+    assert "resuming from the track state of epoch" in log_of(r)
+    assert status.get("resumed_from") is not None and status.get("recovered", 0) >= 1
+    assert status.get("restart_gate", {}).get("passed_at") is not None, status
 
 
 def test_mobile_killed_resumes_where_it_stood(make_runner):
