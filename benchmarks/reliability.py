@@ -15,6 +15,16 @@ dead child per the node table's restart policy), and measures against the goal:
                                                 #   0 crashes, counts exact
     python benchmarks/reliability.py startup    # launch -> first estimate, parallel start
                                                 #   against the former staged start
+    python benchmarks/reliability.py future     # one future-dated Toa (+30, +60 epochs) on
+                                                #   anchor-3's own key, secure: 0 epochs
+                                                #   predicted because of it
+    python benchmarks/reliability.py freeze     # fusion SIGSTOP 3 s, SIGCONT (secure): <= 3
+                                                #   degraded epochs after, the run completes,
+                                                #   fusion honours SIGTERM within its grace
+    python benchmarks/reliability.py resume     # SIGKILL fusion, default tracker, secure,
+                                                #   beside a clean run: <= 3 degraded epochs
+                                                #   after it is back, RMSE <= 1.2x clean,
+                                                #   capture within 2 epochs, down <= 2 s
     python benchmarks/reliability.py all --repeats 2
 
 It measures whatever the checked-out code does (the services' restart behaviour, the
@@ -45,7 +55,8 @@ from toatrack.launch import Runner
 from toatrack.model import TARGET_ID
 from toatrack.recording import read_entities
 
-CASES = ("anchor", "fusion", "mobile", "recorder", "router", "flood", "startup")
+CASES = ("anchor", "fusion", "mobile", "recorder", "router", "flood", "startup",
+         "future", "freeze", "resume")
 
 
 def free_port() -> int:
@@ -339,6 +350,152 @@ def case_startup(out: Path, mode: str = "parallel", per_process: int = 1) -> dic
             "completed": int(res["completed"]), "goal": first <= 3.0}
 
 
+# ------------------------------------------------------- fusion's faults (issue 15)
+# (the fusion branch's cases: a future-dated message, a frozen fusion, a killed fusion with
+# the default tracker; each in the default secure mode)
+
+
+# Example 1's tuned Kalman process noise (kalman.tune_process_noise's result): given, the
+# services skip the search at start (3+ CPU s in fusion, the lean branch removes it) and
+# every value is the one the search gives; the fault cases measure fusion, not that search
+TUNED = ["estimator.kalman.process_noise=0.012115276586285889"]
+
+
+def _run_figures(r: Runner) -> dict:
+    """RMSE and capture from the recorder's summary, statuses from what fusion published."""
+    s = r.summary() or {}
+    st = statuses(r)
+    return {"rmse": s.get("target_rmse_m", math.nan), "capture": s.get("capture_epoch"),
+            "statuses": st, "completed": not r.failure}
+
+
+def _fusion_log(r: Runner) -> str:
+    try:
+        return (r.run_dir / "launch.log").read_text()
+    except OSError:
+        return ""
+
+
+def _as_anchor(r: Runner, index: int) -> zenoh.Session:
+    """A session with anchor `index`'s own identity (its certificate in secure mode): what
+    a legitimate but faulty (or compromised) anchor can publish."""
+    who = transport.secure_identity(r.secure_dir, "anchor", index)
+    mode = "client" if who is not None else "peer"
+    return zenoh.open(transport.zenoh_config(mode, [r.router],
+                                             None if who else [transport.DEFAULT_LISTEN],
+                                             secure=who))
+
+
+def case_future(out: Path, ahead: int = 30) -> dict:
+    """One well-formed Toa of anchor 3 for epoch k + ahead, sent at epoch k on its own key."""
+    r = make(out, f"future{ahead}", secure=True, overrides=TUNED)
+    assert r.start(), r.failure
+    box: dict = {}
+
+    def inject():
+        while r.current_epoch() < 15 and not r.stop.is_set():
+            time.sleep(0.01)
+        with _as_anchor(r, 3) as s:
+            key = r.keys.toa("anchor/3", TARGET_ID)
+            pub = s.declare_publisher(key, encoding=messages.ENCODINGS[messages.TOA])
+            end = time.time() + 5
+            while not pub.matching_status.matching and time.time() < end:
+                time.sleep(0.02)
+            k = r.current_epoch()
+            j = k + ahead
+            pos = [float(x) for x in r.sc.anchors[3]]
+            pub.put(messages.encode(messages.Toa(r.run_id, j, "anchor/3", TARGET_ID,
+                                                 j * r.sc.epoch_interval + 1e-7, pos,
+                                                 time.time())))
+            box["epoch"] = k
+            time.sleep(0.5)
+            pub.undeclare()
+
+    t = threading.Thread(target=inject, daemon=True)
+    t.start()
+    res = finish(r)
+    t.join(5)
+    f = _run_figures(r)
+    k = box.get("epoch", 15)
+    st = f["statuses"]
+    pred = sum(1 for j in range(k, r.epochs) if st[j] == "predicted")
+    late = ((r.summary() or {}).get("messages", {}).get("toa", {}) or {}).get("late")
+    clock = (r.fusion_status or {}).get("clock", {})
+    return {"ahead": f"+{ahead}", "predicted after it": pred,
+            "missing": st.count("missing"), "late TOA": late,
+            "counted ahead": (clock.get("ahead") or {}).get("dropped", "-"),
+            "RMSE (m)": f["rmse"], "capture": f["capture"],
+            "completed": int(res["completed"]), "goal": pred == 0}
+
+
+def case_freeze(out: Path, stop_s: float = 3.0) -> dict:
+    """Fusion SIGSTOPped at epoch 15 for `stop_s`, then SIGCONT; then the run's end and
+    its shutdown (SIGTERM, the runner's grace, SIGKILL if ignored)."""
+    r = make(out, "freeze", secure=True, overrides=TUNED)
+    assert r.start(), r.failure
+    box: dict = {}
+
+    def freeze():
+        while r.current_epoch() < 15 and not r.stop.is_set():
+            time.sleep(0.01)
+        pid = r.children["fusion"].proc.pid
+        box["stop"] = r.current_epoch()
+        os.killpg(pid, signal.SIGSTOP)
+        time.sleep(stop_s)
+        os.killpg(pid, signal.SIGCONT)
+        box["cont"] = r.current_epoch()
+
+    t = threading.Thread(target=freeze, daemon=True)
+    t.start()
+    try:
+        done = r.wait_done()
+    finally:
+        t0 = time.time()
+        r.shutdown()
+        stop_wall = time.time() - t0
+    t.join(5)
+    f = _run_figures(r)
+    st = f["statuses"]
+    cont = box.get("cont", r.epochs)
+    log = _fusion_log(r)
+    lost = log.count("lost (liveliness token gone)")
+    killed = "fusion ignored SIGTERM" in log
+    after = sum(1 for j in range(cont + 1, r.epochs) if st[j] != "ok")
+    return {"degraded after SIGCONT": after, "missing": st.count("missing"),
+            "predicted": st.count("predicted"), "anchors reported lost": lost,
+            "SIGKILLed at the end": int(killed), "shutdown (s)": stop_wall,
+            "RMSE (m)": f["rmse"], "capture": f["capture"], "completed": int(done),
+            "goal": after <= 3 and done and not killed and lost < len(r.sc.anchors)}
+
+
+def case_resume(out: Path) -> dict:
+    """A clean run and one whose fusion is SIGKILLed at epoch 20 (the runner restarts it),
+    default tracker, secure; the same seed, so the two differ only by the fault."""
+    clean = make(out, "clean", secure=True, overrides=TUNED)
+    assert clean.start(), clean.failure
+    finish(clean)
+    c = _run_figures(clean)
+    r = make(out, "resume", secure=True, overrides=TUNED)
+    assert r.start(), r.failure
+    box: dict = {}
+    kill_at(r, "fusion", 20, box)
+    res = finish(r)
+    f = _run_figures(r)
+    back = back_epoch(r, "fusion")
+    st = f["statuses"]
+    after = sum(1 for j in range(back, r.epochs) if st[j] != "ok")
+    ratio = f["rmse"] / c["rmse"] if c["rmse"] else math.nan
+    cap = (f["capture"] - c["capture"] if f["capture"] is not None
+           and c["capture"] is not None else math.nan)
+    down = back_after(r, "fusion")
+    return {"estimator": r.estimator, "degraded after back": after,
+            "missing": st.count("missing"), "down (s)": down, "RMSE (m)": f["rmse"],
+            "clean RMSE (m)": c["rmse"], "RMSE / clean": ratio,
+            "capture": f["capture"], "clean capture": c["capture"],
+            "capture - clean": cap, "completed": int(res["completed"]),
+            "goal": after <= 3 and ratio <= 1.2 and abs(cap) <= 2 and down <= 2.0}
+
+
 # --------------------------------------------------------------------------- report
 
 
@@ -383,6 +540,9 @@ def main(argv=None) -> int:
                 variants = [("router", lambda: case_router(out, False))]
                 if args.secure or args.case == "all":
                     variants.append(("router (secure)", lambda: case_router(out, True)))
+            elif case == "future":
+                variants = [("future +30", lambda: case_future(out, 30)),
+                            ("future +60", lambda: case_future(out, 60))]
             elif case == "startup":
                 variants = [("startup staged", lambda: case_startup(out, "staged")),
                             ("startup parallel", lambda: case_startup(out, "parallel"))]
