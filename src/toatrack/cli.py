@@ -29,6 +29,10 @@ def main(argv: list[str] | None = None) -> int:
             from . import launch
 
             return int(launch.main(argv[1:]) or 0)
+        if argv and argv[0] == "scenes":
+            from . import scenes
+
+            return int(scenes.main(argv[1:]) or 0)
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
@@ -133,6 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--no-viewer", action="store_true", help="only print the summary")
     sh.set_defaults(func=cmd_show)
 
+    sub.add_parser("scenes", help="generated scenes: list the families, or write one as a "
+                   "TOML file (see `toatrack scenes -h`)", add_help=False)
     for name in ("launch", *SERVICES):
         sub.add_parser(name, help=f"distributed system: {name} (see `toatrack {name} -h`)",
                        add_help=False)

@@ -99,10 +99,17 @@ class Semicircle(_Trajectory, tag="semicircle", frozen=True, kw_only=True):
 
 
 class Waypoints(_Trajectory, tag="waypoints", frozen=True, kw_only=True):
-    """Straight segments through the waypoints at constant speed, then at rest."""
+    """Straight segments through the waypoints at constant speed, then at rest. Optional
+    per-segment `speeds` (speed changes) and per-waypoint `pauses` (stops; a waypoint
+    that goes back the way it came is a reversal)."""
 
     waypoints: Annotated[list[np.ndarray], _doc("points to pass (m); the first is the start",
                                                 min_length=2)]
+    speeds: Annotated[list[Annotated[float, msgspec.Meta(gt=0)]], _doc(
+        "speed of each segment (m/s), one per segment; empty: `speed` on every one")] = []
+    pauses: Annotated[list[Annotated[float, msgspec.Meta(ge=0)]], _doc(
+        "rest at each waypoint (s), one per waypoint (the first: a delayed start); "
+        "empty: none")] = []
 
     @property
     def start(self) -> np.ndarray:
@@ -208,6 +215,15 @@ class NavigationSpec(_Section, frozen=True, kw_only=True):
         gt=0)] = 60.0
 
 
+class RegionSpec(_Section, frozen=True, kw_only=True):
+    """Where the target can plausibly be (a box): trackers check restarts against it.
+    Without it, `TrackerSetup.region` is the anchors' bounding box plus a margin
+    (estimators/base.py, `default_region`)."""
+
+    lower: Annotated[np.ndarray, _doc("lower corner (m), one number per axis")]
+    upper: Annotated[np.ndarray, _doc("upper corner (m), above `lower` on every axis")]
+
+
 class PcrbSpec(_Section, frozen=True, kw_only=True):
     """The posterior Cramer-Rao bound's motion model."""
 
@@ -236,6 +252,9 @@ class ScenarioFile(_Section, frozen=True, kw_only=True):
         "[estimator.kalman], ...): see the estimator registry")] = {}
     navigation: NavigationSpec = msgspec.field(default_factory=NavigationSpec)
     pcrb: PcrbSpec = msgspec.field(default_factory=PcrbSpec)
+    region: Annotated[RegionSpec | None, _doc(
+        "the target's plausible region (a box); none: the anchors' bounding box plus a "
+        "margin")] = None
 
 
 # ------------------------------------------------------------------------------ scenario
@@ -294,6 +313,10 @@ class Scenario:
     @property
     def pcrb(self) -> PcrbSpec:
         return self.file.pcrb
+
+    @property
+    def region(self) -> RegionSpec | None:
+        return self.file.region
 
     @property
     def mobiles(self) -> tuple[MobileSpec, ...]:
@@ -552,6 +575,7 @@ def _check_geometry(f: ScenarioFile, source: str) -> None:
     if isinstance(t, Waypoints):
         for i, p in enumerate(t.waypoints):
             _vec(p, dim, f"target.waypoints[{i}]", source)
+        _check_waypoint_lists(t, source)
     else:
         _vec(t.start, dim, "target.start", source)
     if isinstance(t, Semicircle):
@@ -561,6 +585,8 @@ def _check_geometry(f: ScenarioFile, source: str) -> None:
                                 "radius in the horizontal plane would be zero)", source)
     for k, m in enumerate(f.mobiles):
         _vec(m.start, dim, f"mobiles[{k}].start", source)
+    if f.region is not None:
+        _check_region(f.region, dim, source)
     if f.navigation.law == "intercept" and f.navigation.mode != "capture":
         raise ScenarioError("navigation.law", "\"intercept\" is a capture law: it needs "
                             "mode = \"capture\" (keep-distance uses the cubic law)", source)
@@ -576,6 +602,26 @@ def _check_geometry(f: ScenarioFile, source: str) -> None:
             if getattr(n, key) is not None:
                 raise ScenarioError(f"noise.{key}", f"only with model = \"paper\" (this "
                                     f"scenario's model is {n.model!r})", source)
+
+
+def _check_waypoint_lists(t: Waypoints, source: str) -> None:
+    """`speeds` has one entry per segment and `pauses` one per waypoint (or none)."""
+    n = len(t.waypoints)
+    if t.speeds and len(t.speeds) != n - 1:
+        raise ScenarioError("target.speeds", f"must be a list of {n - 1} speeds (one per "
+                            f"segment), got {len(t.speeds)}", source)
+    if t.pauses and len(t.pauses) != n:
+        raise ScenarioError("target.pauses", f"must be a list of {n} durations (one per "
+                            f"waypoint), got {len(t.pauses)}", source)
+
+
+def _check_region(r: RegionSpec, dim: int, source: str) -> None:
+    """Both corners of `dimension` numbers, lower below upper on every axis."""
+    _vec(r.lower, dim, "region.lower", source)
+    _vec(r.upper, dim, "region.upper", source)
+    if not np.all(r.upper > r.lower):
+        raise ScenarioError("region.upper", f"must be above region.lower on every axis "
+                            f"({r.lower.tolist()} .. {r.upper.tolist()})", source)
 
 
 def _estimator_section(f: ScenarioFile, source: str) -> Any:

@@ -4,7 +4,9 @@ The paper names the shapes (sinusoid, cubic, semicircle) but not their parameter
 scenario files carry them. In 3-D the path is horizontal: at the height of `start`
 (sinusoid, cubic), of `center` (semicircle), or through the 3-D waypoints as given. The
 semicircle keeps circling after its half turn; a scenario picks speed and epochs so that
-the run covers half a circle.
+the run covers half a circle. Waypoints may carry a speed per segment and a rest per
+waypoint (`speeds`, `pauses`): stops, reversals and speed changes for the scene generator
+(scenes.py); without them the path is the constant-speed one, computed as before.
 """
 
 from __future__ import annotations
@@ -31,10 +33,15 @@ class Trajectory:
         n[0], n[1] = -u[1], u[0]
         self._u, self._n = u, n
         self._start = start
+        self._legs: list[tuple[float, float, np.ndarray, np.ndarray]] = []
         if isinstance(spec, Waypoints):
             self._wps = np.array(spec.waypoints, dtype=float)
             seg = np.linalg.norm(np.diff(self._wps, axis=0), axis=1)
             self._cum = np.concatenate([[0.0], np.cumsum(seg)])
+            if spec.speeds or spec.pauses:
+                self._legs = _legs(self._wps, list(spec.speeds) or [spec.speed] * len(seg),
+                                   list(spec.pauses) or [0.0] * len(self._wps))
+                self._leg_starts = np.array([leg[0] for leg in self._legs])
         if isinstance(spec, Semicircle):
             self._center = np.asarray(spec.center, dtype=float)
             rel = start - self._center
@@ -74,6 +81,8 @@ class Trajectory:
             vel[0] = -s.speed * math.sin(a)
             vel[1] = s.speed * math.cos(a)
             return pos, vel
+        if isinstance(s, Waypoints) and self._legs:
+            return self._leg_state(t)
         if isinstance(s, Waypoints):
             d = s.speed * t
             wps, cum = self._wps, self._cum
@@ -85,3 +94,42 @@ class Trajectory:
             f = (d - cum[i]) / length
             return wps[i] + f * seg, s.speed * seg / length
         raise ValueError(f"unknown trajectory {s!r}")
+
+    def _leg_state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity on the timed legs (moves and rests) at time t."""
+        i = int(np.searchsorted(self._leg_starts, t, side="right") - 1)
+        t0, t1, p0, p1 = self._legs[max(i, 0)]
+        if i < 0 or t >= t1:  # before the first leg cannot happen (t0 = 0); after the last
+            return (p1 if i >= 0 else p0).copy(), np.zeros(self.dim)
+        f = (t - t0) / (t1 - t0)
+        return p0 + f * (p1 - p0), (p1 - p0) / (t1 - t0)
+
+    def duration(self) -> float | None:
+        """Time to the end of the path (waypoints: then at rest); None if it never ends."""
+        s = self.spec
+        if not isinstance(s, Waypoints):
+            return None
+        if self._legs:
+            return self._legs[-1][1]
+        return float(self._cum[-1] / s.speed)
+
+
+def _legs(wps: np.ndarray, speeds: list[float], pauses: list[float]
+          ) -> list[tuple[float, float, np.ndarray, np.ndarray]]:
+    """Timed legs (start, end, from, to): a rest (from == to) wherever a pause is given,
+    a move at its segment's speed between waypoints (zero-length segments skipped)."""
+    legs = []
+    t = 0.0
+    for i, p in enumerate(wps):
+        if pauses[i] > 0:
+            legs.append((t, t + pauses[i], p, p))
+            t += pauses[i]
+        if i + 1 < len(wps):
+            length = float(np.linalg.norm(wps[i + 1] - p))
+            if length > 0:
+                dt = length / speeds[i]
+                legs.append((t, t + dt, p, wps[i + 1]))
+                t += dt
+    if not legs:
+        legs.append((0.0, 0.0, wps[0], wps[0]))
+    return legs

@@ -44,6 +44,29 @@ def epoch_status(target_predicted: bool, degraded: bool) -> EstimateStatus:
     return STATUS_DEGRADED if degraded else STATUS_OK
 
 
+REGION_MARGIN_FRACTION = 0.25  # default region: the anchors' box grown by this x its side
+REGION_MARGIN_MIN_M = 2.0  # ... and by at least this much (m) on every side
+
+
+def default_region(anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The anchors' bounding box grown on every side by max(REGION_MARGIN_MIN_M,
+    REGION_MARGIN_FRACTION x its largest side): one margin for every axis, so a flat
+    layout (anchors at one or two heights, a corridor) still leaves room across it."""
+    a = np.asarray(anchors, dtype=float)
+    lo, hi = a.min(axis=0), a.max(axis=0)
+    margin = max(REGION_MARGIN_MIN_M, REGION_MARGIN_FRACTION * float(np.max(hi - lo)))
+    return lo - margin, hi + margin
+
+
+def scenario_region(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the target's plausible region: the scenario's `[region]`, else
+    `default_region` of its active anchors."""
+    if sc.region is not None:
+        return (np.asarray(sc.region.lower, dtype=float).copy(),
+                np.asarray(sc.region.upper, dtype=float).copy())
+    return default_region(sc.anchors)
+
+
 @dataclass(frozen=True)
 class TrackerSetup:
     """What an estimator knows before the first epoch (never the truth, never a list of
@@ -59,6 +82,9 @@ class TrackerSetup:
     noise: NoiseSpec | None = None  # the scenario's measurement model (likelihood users)
     mobile_max_speeds: dict[str, float] = field(default_factory=dict)  # m/s, per mobile
     target: str = TARGET_ID
+    # (lower, upper) corners of the target's plausible region (scenario_region); None when
+    # built without a scenario
+    region: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def from_scenario(cls, sc: Scenario, settings: Any = None,
@@ -72,7 +98,8 @@ class TrackerSetup:
                    mobile_starts={k: m.start.copy() for k, m in zip(ids, sc.mobiles, strict=True)},
                    settings=settings, min_anchors=sc.estimator.min_anchors, noise=sc.noise,
                    mobile_max_speeds={k: float(m.max_speed)
-                                      for k, m in zip(ids, sc.mobiles, strict=True)})
+                                      for k, m in zip(ids, sc.mobiles, strict=True)},
+                   region=scenario_region(sc))
 
 
 class Estimator(ABC):
