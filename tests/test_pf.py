@@ -202,3 +202,27 @@ def test_pf_beats_kalman_and_more_particles_do_not_hurt():
     gap_db = 20 * math.log10(rm[("kalman", None)] / rm[("pf", 1500)])
     assert gap_db > 6.0, rm
     assert rm[("pf", 1500)] < 1.03 * rm[("pf", 300)], rm
+
+
+def test_the_start_covers_its_error_when_the_fix_is_far_off():
+    """Issue 14: in this generated 3-D hall the first epoch's SDP fix is 16.6 m off; the
+    first release drew its start around the fix, one particle took all the weight, and pf
+    started 13.8 m off reporting sigma 0.021 m (NEES 9e5). The start now searches the
+    likelihood's modes (pf_start.py): its first estimate's NEES stays below the 99.9 %
+    chi-square(3) quantile on the run seed of that defect and three more (measured: 0.2-
+    2.9 on seeds 0-3, mean 2.2 over seeds 0-11)."""
+    from pathlib import Path
+
+    from scipy.stats import chi2
+
+    path = Path(__file__).parent / "data" / "pf-start-hall3d.toml"
+    sc = resolve_study(load_scenario(path, ["epochs=1", "estimator.kalman.process_noise=0.01"]),
+                       ["pf"])
+    est = for_scenario(sc, "pf")
+    limit = chi2.ppf(0.999, 3)
+    for seed in (sc.seed, 0, 1, 2):
+        tr = simulate_run(sc, "pf", seed=seed, estimator=est)
+        e = tr.estimates[0]
+        d = e.position - tr.truth_target[0]
+        nees = float(d @ np.linalg.solve(e.position_cov, d))
+        assert nees < limit, (seed, np.linalg.norm(d), np.sqrt(np.trace(e.position_cov)), nees)

@@ -26,10 +26,12 @@ Model (the scenario's own, `setup.noise`):
 
 Start and recovery come from the prior-free joint WMMA SDP (sdp.py's tracker, run every
 epoch as a component, its boxes centred on the filter's prediction): the first target fix
-starts the particles by importance sampling around the SDP fix with a flat position prior
-(weights likelihood / proposal, one refit of the proposal). The filter restarts the same
-way when the evidence of the epoch's TOAs under such a fresh start (flat over the anchors'
-bounding box) beats the prediction's at the prior odds `lost_prior` (tested when the SDP
+starts the particles by importance sampling under a flat position prior (pf_start.py: the
+likelihood's modes found from the SDP fix and from a scan of the plausible region, a
+mixture proposal on them and a defensive uniform one, weights likelihood / proposal), so
+the start's covariance covers its error even when the fix is far off. The filter restarts
+the same way when the evidence of the epoch's TOAs under such a fresh start (flat over the
+anchors' bounding box) beats the prediction's at the prior odds `lost_prior` (tested when the SDP
 fix leaves the cloud's gate, the effective sample size collapses or no particle has a
 finite likelihood), or when the fix stays outside the gate for `lost_epochs` epochs.
 
@@ -49,9 +51,10 @@ import numpy as np
 from scipy import special
 
 from ..model import EpochData, Estimate
-from .base import Estimator, TrackerSetup, epoch_status
+from .base import Estimator, TrackerSetup, default_region, epoch_status
 from .epoch import EpochPreparer
 from .kalman import cv_model
+from .pf_start import start_cloud
 from .registry import EstimatorInfo
 from .sdp import SdpSettings, SdpTracker
 
@@ -77,8 +80,9 @@ class PfSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_onl
         gt=0, description="target velocity prior std at a (re)start (m/s), the PCRB's "
         "prior")] = 1.0
     initial_spread: Annotated[float, msgspec.Meta(
-        gt=0, description="std of the Gaussian proposal around the SDP fix at a (re)start "
-        "(m); the position prior is flat (weights likelihood / proposal)")] = 1.5
+        gt=0, description="a (re)start's length scale (m): the first step of its search "
+        "for the likelihood's modes, and half the largest std of a proposal component; "
+        "the position prior is flat (weights likelihood / proposal)")] = 1.5
     resample_threshold: Annotated[float, msgspec.Meta(
         gt=0, le=1, description="resample (systematic) when the effective sample size "
         "falls below this fraction of the particles")] = 0.5
@@ -283,7 +287,8 @@ class ParticleFilter(Estimator):
             epoch_interval=setup.epoch_interval, mobile_ids=setup.mobile_ids,
             mobile_starts=setup.mobile_starts, settings=S.sdp or SdpSettings(),
             min_anchors=setup.min_anchors, noise=noise,
-            mobile_max_speeds=setup.mobile_max_speeds, target=setup.target)
+            mobile_max_speeds=setup.mobile_max_speeds, target=setup.target,
+            region=setup.region)
         self._sdp = SdpTracker(sdp_setup, variant="wmma")
         self.reset()
 
@@ -309,7 +314,8 @@ class ParticleFilter(Estimator):
 
     def _target_loglik(self, prep, ys: np.ndarray) -> tuple[np.ndarray, int]:
         """log p(target rows and phi rows | particle) with the target's emission time
-        integrated out; also the number of rows used."""
+        integrated out; also the number of rows used. Positions other than the particles
+        (the start's search: any number of rows) see each mobile at its cloud's mean."""
         c = self.setup.signal_speed
         er = prep.rows[prep.target]
         X = er.positions
@@ -317,8 +323,9 @@ class ParticleFilter(Estimator):
         dists = [np.linalg.norm(ys[:, None, :] - X[None], axis=2)]
         for k, t in prep.phi.items():
             if k in self._z:
+                z = self._z[k] if len(ys) == len(self._z[k]) else self._w @ self._z[k]
                 toas.append(np.array([t]))
-                dists.append(np.linalg.norm(ys - self._z[k], axis=1)[:, None])
+                dists.append(np.linalg.norm(ys - z, axis=-1).reshape(-1, 1))
         toa = np.concatenate(toas)
         D = np.concatenate(dists, axis=1)
         ref = float(toa.min())
@@ -456,29 +463,22 @@ class ParticleFilter(Estimator):
 
     def _fresh_cloud(self, prep, fix: np.ndarray, rng: np.random.Generator,
                      logw_base: np.ndarray):
-        """A start without a prior: positions by adaptive importance sampling under a flat
-        prior (a Gaussian proposal around the SDP fix, then one refit to the weighted
-        cloud, its covariance doubled), velocities from their prior. Returns (positions,
-        velocities, log weights = logw_base + log likelihood - log proposal, rows used)."""
+        """A start without a prior (pf_start.start_cloud: modes of the likelihood found
+        from the SDP fix and a scan of the plausible region, a mixture proposal on them),
+        velocities from their prior. Returns (positions, velocities, log weights =
+        logw_base + log likelihood - log proposal, rows used)."""
         S = self.settings
         n, m = S.particles, self.setup.dimension
-        mean, chol = np.asarray(fix, float), S.initial_spread * np.eye(m)
-        for stage in range(2):
-            u = rng.standard_normal((n, m))
-            Y = mean[None] + u @ chol.T
-            lq = (-0.5 * np.sum(u * u, axis=1) - 0.5 * m * _LOG_2PI
-                  - float(np.sum(np.log(np.diag(chol)))))
-            ll, n_toa = self._target_loglik(prep, Y)
-            logw = logw_base + ll - lq
-            if stage == 1 or not np.isfinite(logw).any():
-                break
-            w = np.exp(logw - logw.max())
-            w /= w.sum()
-            mean = w @ Y
-            cov = 2.0 * _weighted_cov(Y, w, mean) + 1e-4 * np.eye(m)
-            chol = np.linalg.cholesky(cov)
+        rows = [0]
+
+        def loglik(Y: np.ndarray) -> np.ndarray:
+            ll, rows[0] = self._target_loglik(prep, Y)
+            return ll
+
+        region = self.setup.region or default_region(prep.rows[prep.target].positions)
+        Y, ll, lq = start_cloud(loglik, fix, region, n, rng, S.initial_spread)
         V = S.initial_velocity_std * rng.standard_normal((n, m))
-        return Y, V, logw, n_toa
+        return Y, V, logw_base + ll - lq, rows[0]
 
     def _check_track(self, prep, fix, rng, logw_base, logw) -> tuple[str, np.ndarray | None]:
         """Is the track lost? Cheap screens first (the SDP fix outside the cloud's gate,
