@@ -322,6 +322,37 @@ def _within(nees: np.ndarray, dim: int, p: float = 0.95) -> float | None:
     return float(np.mean(a <= chi2.ppf(p, dim)))
 
 
+TWO_SIGMA_NEES = 4.0  # the 2-sigma ellipse: NEES <= 2^2
+
+
+def two_sigma_expected(dim: int) -> float:
+    """Share of a consistent tracker's epochs inside its 2-sigma ellipse: the chi-square
+    (dim) probability of NEES <= 4 (0.865 in 2-D, 0.739 in 3-D)."""
+    from scipy.stats import chi2
+
+    return float(chi2.cdf(TWO_SIGMA_NEES, dim))
+
+
+def _within_2sigma(nees: np.ndarray) -> float | None:
+    a = np.asarray(nees, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(np.mean(a <= TWO_SIGMA_NEES)) if a.size else None
+
+
+def per_run_block(scores: Sequence[RunScore], seeds: Sequence[int],
+                  capture_radius: float) -> list[dict]:
+    """One row per run (so a diverged run shows without a custom driver): its seed,
+    target RMSE, NEES mean, 2-sigma coverage and capture epoch."""
+    rows = []
+    for s, seed in zip(scores, seeds, strict=True):
+        capture = metrics.capture_epoch(s.closest, capture_radius) if s.mobiles else None
+        rows.append({"seed": int(seed), "target_rmse_m": metrics.rmse(s.target_sq),
+                     "target_nees_mean": _mean(s.target_nees),
+                     "target_nees_within_2sigma": _within_2sigma(s.target_nees),
+                     "capture_epoch": capture})
+    return rows
+
+
 def consistency_block(scores: Sequence[RunScore]) -> dict:
     """The extras over runs and epochs: NEES of the tracker's covariance and the SDP fix's
     RMSE beside the tracker's (None where no estimate carried them)."""
@@ -338,6 +369,8 @@ def consistency_block(scores: Sequence[RunScore]) -> dict:
             rejected[why] = rejected.get(why, 0) + n
     return {
         "target_nees_mean": _mean(t_nees),
+        "target_nees_within_2sigma": _within_2sigma(t_nees),
+        "nees_2sigma_expected": two_sigma_expected(dim),
         "target_nees_within_95": _within(t_nees, dim),
         "mobile_nees_mean": _mean(m_nees),
         "nees_dimension": dim,
@@ -348,11 +381,13 @@ def consistency_block(scores: Sequence[RunScore]) -> dict:
 
 
 def summarize_runs(scores: Sequence[RunScore], capture_radius: float,
-                   keep_distance: float | None = None) -> dict:
+                   keep_distance: float | None = None,
+                   seeds: Sequence[int] | None = None) -> dict:
     """simulate's block: design.md §6 metrics over runs and epochs, plus per-epoch curves.
 
     keep_distance: in keep-distance mode, the range to hold; adds `range_rms_error_m`, the
     RMS of (true range - distance) over the second half of every run and every mobile.
+    seeds: the runs' seeds; adds `per_run` (per_run_block).
     """
     target_sq = np.stack([s.target_sq for s in scores])  # (R, E)
     mobile_sq = np.stack([s.mobile_sq for s in scores])  # (R, E, M)
@@ -395,6 +430,8 @@ def summarize_runs(scores: Sequence[RunScore], capture_radius: float,
     block["sdp_target_rmse_by_epoch_m"] = (
         _nan_rms_curve(np.stack([s.sdp_target_sq for s in scores]))
         if block["sdp_target_rmse_m"] is not None else [])
+    if seeds is not None:
+        block["per_run"] = per_run_block(scores, seeds, capture_radius)
     return block
 
 

@@ -203,10 +203,12 @@ def summarize(traces: list[RunTrace], capture_radius: float,
 
     keep_distance: in keep-distance mode, the range to hold; adds `range_rms_error_m`, the
     RMS of (true range - distance) over the second half of every run and every mobile.
+    `per_run` lists each run's seed, RMSE, NEES mean, 2-sigma coverage and capture epoch.
     """
     from .scoring import score_trace, summarize_runs
 
-    return summarize_runs([score_trace(t) for t in traces], capture_radius, keep_distance)
+    return summarize_runs([score_trace(t) for t in traces], capture_radius, keep_distance,
+                          seeds=[t.seed for t in traces])
 
 
 def uses_phi(name: str) -> bool:
