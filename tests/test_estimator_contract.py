@@ -7,7 +7,9 @@ estimator (built in or a plug-in) is checked by this file without a line of its 
                            status "degraded", the absent receivers listed
     bad samples            NaN, duplicate and wrong-dimension samples are counted, never raised
     reset / seed           a reused estimator equals a fresh one; a stochastic one depends on
-                           the seed only
+                           the seed only; after a run with a persistently biased link (long
+                           enough for a link monitor to flag it) a reset estimator still
+                           equals a fresh one
 """
 
 from __future__ import annotations
@@ -70,21 +72,28 @@ def test_translation_moves_the_estimates(name):
         np.testing.assert_allclose(b.est_mobile(k) - shift, a.est_mobile(k), atol=0.05)
 
 
-def _epochs(sc, seed, drop=0):
+def _epochs(sc, seed, drop=0, epochs=EPOCHS, bias=None):
     """Open-loop epochs of the scenario's target and mobiles at their starts, with `drop`
-    anchors removed at random in each."""
+    anchors removed at random in each; bias = (receiver, emitter, metres) adds a constant
+    range to that link in every epoch."""
     world = World(sc)
     mm = MeasurementModel.from_scenario(sc, seed=seed)
     anchors = sc.anchor_positions()
     rng = np.random.default_rng(seed + 77)
-    for j in range(EPOCHS):
+    for j in range(epochs):
         t = world.epoch_time(j)
         em = world.emitters(j)
         keep = dict(anchors)
         for a in rng.choice(sorted(anchors), size=drop, replace=False):
             keep.pop(a)
         te = {e: mm.emission_time(j, e, t) for e in em}
-        yield mm.epoch_data(j, t, keep, em, te, TARGET_ID), set(anchors) | set(sc.mobile_ids)
+        data = mm.epoch_data(j, t, keep, em, te, TARGET_ID)
+        if bias is not None:
+            r, e, b = bias
+            data.samples = [ToaSample(s.receiver, s.emitter, s.toa + b / sc.signal_speed,
+                                      s.receiver_position)
+                            if (s.receiver, s.emitter) == (r, e) else s for s in data.samples]
+        yield data, set(anchors) | set(sc.mobile_ids)
 
 
 def _open_loop_rmse(sc, name, drop):
@@ -143,3 +152,29 @@ def test_reset_and_seed_determinism(name):
         other = for_scenario(resolve_study(sc, [name]), name)
         t = simulate_run(resolve_study(sc, [name]), name, seed=5, estimator=other)
         np.testing.assert_array_equal(t.est_target, first.est_target)
+
+
+BIASED_LINK = ("anchor/5", TARGET_ID, 25.0)
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_reset_forgets_what_a_biased_link_taught(name):
+    """Issue 14.6: 12 clean epochs never exercise a link monitor's memory. Here a first run
+    of 40 epochs has +25 m on one link of the target (a link monitor flags it well within
+    that); after reset() the same object must run a clean sequence exactly as a fresh
+    estimator does (a monitor that kept its flags or averages leaves the link out, or
+    corrects it, in the first epochs of the next run)."""
+    sc = resolve_study(scenario(), [name])
+    est = for_scenario(sc, name)
+    est.reset(3)
+    for data, expected in _epochs(sc, seed=6, epochs=40, bias=BIASED_LINK):
+        est.step(data, {}, expected)
+    if hasattr(est, "flagged_links"):  # the test must reach the monitor's memory
+        assert BIASED_LINK[:2] in est.flagged_links, (name, est.flagged_links)
+    fresh = for_scenario(sc, name)
+    outs = []
+    for e in (est, fresh):
+        e.reset(3)
+        outs.append(np.array([e.step(d, {}, x).position
+                              for d, x in _epochs(sc, seed=7, epochs=12)]))
+    np.testing.assert_array_equal(outs[0], outs[1])

@@ -260,3 +260,53 @@ def test_paired_monte_carlo_beats_kalman_and_wmma():
     for a, b, c in zip(out["map"], out["kalman"], out["wmma"], strict=True):
         e = [np.sqrt(np.mean(t.target_sq_err)) for t in (a, b, c)]
         assert e[0] < 0.7 * min(e[1], e[2]), e
+
+
+# --------------------------------------------------------------------------- defects (issue 14)
+
+
+def test_target_under_min_anchors_while_a_mobiles_rows_fail_the_gates():
+    """Issue 14.6: the target heard by 3 anchors (< min_anchors = 4) while 6 of the mobile's
+    rows are 30 m late: the mobile is suspected lost, there is no target fix to restart
+    from, and the restart candidate came back without a cost (KeyError: 'cost'). The
+    target is only predicted; the mobile keeps its dead-reckoned track."""
+    sc = example1(20)
+    est = for_scenario(sc, "map")
+    mobile = sc.mobile_ids[0]
+    late = {f"anchor/{i}" for i in range(6)}
+    heard = {"anchor/0", "anchor/1", "anchor/2"}
+
+    def offset(j, r, e):
+        return 30.0 if j == 12 and e == mobile and r in late else 0.0
+
+    world = World(sc)
+    mm = MeasurementModel.from_scenario(sc, seed=1)
+    anchors = sc.anchor_positions()
+    est.reset(1)
+    for j in range(14):
+        t = world.epoch_time(j)
+        em = world.emitters(j)
+        te = {e: mm.emission_time(j, e, t) for e in em}
+        data = mm.epoch_data(j, t, anchors, em, te, TARGET_ID)
+        data.samples = [ToaSample(s.receiver, s.emitter,
+                                  s.toa + offset(j, s.receiver, s.emitter) / sc.signal_speed,
+                                  s.receiver_position) for s in data.samples
+                        if not (j == 12 and s.emitter == TARGET_ID
+                                and s.receiver_position is not None and s.receiver not in heard)]
+        out = est.step(data, {}, set(anchors) | set(sc.mobile_ids))
+        if j == 12:
+            assert out.status == "predicted"
+            assert np.linalg.norm(out.mobiles[mobile] - em[mobile]) < 0.5
+            assert sum(out.rejected.values()) >= 1
+        assert np.all(np.isfinite(out.position))
+
+
+def test_every_attribute_exists_before_the_first_step():
+    """Issue 14.6: state set as a side effect of a helper (`_b_mean` was created by
+    `_rows`, never in __init__ or reset) is state reset() cannot forget. A step may change
+    the tracker's attributes, never create one."""
+    sc = example1(4)
+    est = for_scenario(sc, "map")
+    held = set(vars(est))
+    open_loop(sc, est, 4)
+    assert set(vars(est)) == held, set(vars(est)) ^ held

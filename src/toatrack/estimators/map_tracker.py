@@ -150,9 +150,10 @@ class _Rows:
     """One epoch's measurement rows, arranged for the fit (see MapTracker._rows)."""
 
     __slots__ = ("r", "X", "slot_e", "slot_r", "phi", "bcol", "key", "emitter", "phi_idx",
-                 "ridx", "ce", "cr", "sel")
+                 "ridx", "ce", "cr", "sel", "b_mean")
 
-    def __init__(self, r, X, slot_e, slot_r, phi, bcol, key, emitter, nslot):
+    def __init__(self, r, X, slot_e, slot_r, phi, bcol, key, emitter, nslot, b_mean=None):
+        self.b_mean = np.zeros(nslot) if b_mean is None else b_mean  # offsets' prior means
         self.r, self.X, self.slot_e, self.slot_r = r, X, slot_e, slot_r
         self.phi, self.bcol, self.key, self.emitter = phi, bcol, key, emitter
         self.phi_idx = np.flatnonzero(phi)
@@ -164,18 +165,19 @@ class _Rows:
         self.sel[np.arange(len(r)), slot_e] = 1.0
         self.sel[self.phi_idx, slot_r[self.phi_idx]] = -1.0
 
-    def with_data(self, r: np.ndarray, X: np.ndarray) -> _Rows:
-        """The same layout with this epoch's pseudo-ranges and receiver positions."""
+    def with_data(self, r: np.ndarray, X: np.ndarray, b_mean: np.ndarray) -> _Rows:
+        """The same layout with this epoch's pseudo-ranges, receiver positions and the
+        emitters' offset prior means."""
         out = object.__new__(_Rows)
         for name in self.__slots__:
             setattr(out, name, getattr(self, name))
-        out.r, out.X = r, X
+        out.r, out.X, out.b_mean = r, X, b_mean
         return out
 
     def take(self, keep: np.ndarray) -> _Rows:
         return _Rows(self.r[keep], self.X[keep], self.slot_e[keep], self.slot_r[keep],
                      self.phi[keep], self.bcol[keep], [self.key[i] for i in np.flatnonzero(keep)],
-                     self.emitter[keep], self.sel.shape[1])
+                     self.emitter[keep], self.sel.shape[1], self.b_mean)
 
     def __len__(self):
         return len(self.r)
@@ -213,6 +215,8 @@ class MapTracker(Estimator):
         self._b_prec = 1.0 / max(c_std * c_std, 1e-12) if c_std > 0 else 1e12
         self._prep = EpochPreparer.for_setup(setup)
         self._cv_key: tuple | None = None
+        self._cv: tuple[np.ndarray, np.ndarray] | None = None
+        self._clock = _Stopwatch()
         self._layouts: dict[tuple, _Rows] = {}
         self._eye_m = np.eye(m)
         self.newton_iterations = 0  # diagnostics: Newton steps taken since construction
@@ -289,9 +293,9 @@ class MapTracker(Estimator):
             x_pred, P_pred = self.x.copy(), self.P.copy()
             fit = self._robust_fit(rows_all, x_pred, P_pred, prep)
             if fit is not None and fit["suspect"]:
-                alt = self._restart_candidate(data, controls, expected, rows_all, prep, fit)
+                alt, alt_solver_s = self._restart_candidate(data, controls, expected, prep)
+                sdp_solver_s += alt_solver_s
                 if alt is not None:
-                    sdp_solver_s += alt.pop("sdp_solver_s")
                     if alt["cost"] + S.restart_margin < fit["cost"]:
                         fit = alt
                         restarted = True
@@ -422,7 +426,7 @@ class MapTracker(Estimator):
         c = st.signal_speed
         tgt = st.target
         r, X, layout = [], [], []
-        self._b_mean = np.zeros(len(self.emitters))
+        b_mean = np.zeros(len(self.emitters))
         t_ok = prep.usable[tgt] and self.has_target
         for e_i, e in enumerate(self.emitters):
             er = prep.rows[e]
@@ -433,7 +437,7 @@ class MapTracker(Estimator):
             if e == tgt and self.settings.use_phi and prep.phi:
                 ref = min(ref, min(prep.phi.values()))
                 ph = tuple(mid for mid in self.mids if mid in prep.phi)
-            self._b_mean[e_i] = c * (prep.time - ref)
+            b_mean[e_i] = c * (prep.time - ref)
             r.append(c * (er.toa - ref))
             X.append(er.positions)
             if ph:
@@ -442,7 +446,8 @@ class MapTracker(Estimator):
             layout.append((e_i, er.receivers, ph))
         if not r:
             return _Rows(np.zeros(0), np.zeros((0, m)), np.zeros(0, int), np.zeros(0, int),
-                         np.zeros(0, bool), np.zeros(0, int), [], np.zeros(0, int), self.nslot)
+                         np.zeros(0, bool), np.zeros(0, int), [], np.zeros(0, int), self.nslot,
+                         b_mean)
         key = tuple(layout)
         struct = self._layouts.get(key)
         if struct is None:
@@ -450,7 +455,7 @@ class MapTracker(Estimator):
             if len(self._layouts) > 64:
                 self._layouts.clear()
             self._layouts[key] = struct
-        return struct.with_data(np.concatenate(r), np.concatenate(X))
+        return struct.with_data(np.concatenate(r), np.concatenate(X), b_mean)
 
     def _layout(self, layout) -> _Rows:
         """The structure of the rows of `layout` [(emitter index, receivers, phi mobiles)]."""
@@ -583,7 +588,7 @@ class MapTracker(Estimator):
         e = rows.r - b[rows.bcol - self.ns] - d
         nll, g_e, g_d, h = self.lik.terms(e, d)
         dx = xs - mu
-        db = b - self._b_mean
+        db = b - rows.b_mean
         F = 0.5 * dx @ Lam @ dx + 0.5 * float(np.sum(bprec * db * db)) + float(nll.sum())
         return F, d, u, e, g_e, g_d, h
 
@@ -601,7 +606,7 @@ class MapTracker(Estimator):
             if g_d.any():
                 grad[:ns] -= Je[:, :ns].T @ g_d  # d d / d x = -d e / d x on the state
             grad[:ns] += Lam @ (xs - mu)
-            grad[ns:] += bprec * (b - self._b_mean)
+            grad[ns:] += bprec * (b - rows.b_mean)
             H = (Je * h[:, None]).T @ Je
             H[:ns, :ns] += Lam
             H[ns:, ns:] += np.diag(bprec)
@@ -804,9 +809,10 @@ class MapTracker(Estimator):
                 continue
         return out
 
-    def _restart_candidate(self, data, controls, expected, rows_all, prep, fit):
+    def _restart_candidate(self, data, controls, expected, prep):
         """The prior-free SDP fix (target box off) and a MAP from it with a diffuse
-        prior on the target (module docstring, step 5)."""
+        prior on the target (module docstring, step 5): (the candidate fit or None when
+        there is no prior-free fix, the SDP's solver seconds)."""
         S, m = self.settings, self.m
         mob = self._mobile_positions()
         self._sdp.reset()
@@ -832,10 +838,9 @@ class MapTracker(Estimator):
                 alt = cand
         self.x, self.P = saved
         if alt is None:
-            return {"inliers": -1, "sdp_solver_s": est.solver_s}
-        alt.update(sdp_solver_s=est.solver_s, sdp_target=est.sdp_position,
-                   sdp_mobiles=dict(est.sdp_mobiles))
-        return alt
+            return None, est.solver_s
+        alt.update(sdp_target=est.sdp_position, sdp_mobiles=dict(est.sdp_mobiles))
+        return alt, est.solver_s
 
     def _update_links(self, fit) -> None:
         """6. Each link's average normal score at the posterior; flag / un-flag."""
