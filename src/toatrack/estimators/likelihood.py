@@ -33,6 +33,7 @@ Newton problem (it changes nothing at any realistic noise level).
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 from scipy import special
@@ -40,6 +41,24 @@ from scipy import special
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _SQRT12 = math.sqrt(12.0)
 _F_LO, _F_HI = 1e-300, 1.0 - 1e-16  # CDF clip before Phi^-1: scores in about [-37, 8.2]
+
+
+class Likelihood(Protocol):
+    """What the trackers need of a per-TOA likelihood (see the module docstring)."""
+
+    name: str
+
+    def terms(self, e: np.ndarray, d: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
+
+    def score(self, e: np.ndarray, d: np.ndarray, extra_var: np.ndarray | float = 0.0
+              ) -> np.ndarray: ...
+
+    def mean(self, d: np.ndarray) -> np.ndarray: ...
+
+    def median(self, d: np.ndarray) -> np.ndarray: ...
+
+    def variance(self, d: np.ndarray) -> np.ndarray: ...
 
 
 def _mills(z):
@@ -209,7 +228,7 @@ class StudentT:
         return np.full_like(np.asarray(d, float), self.std ** 2)
 
 
-def likelihood_for(noise, sensing_floor: float = 1e-4):
+def likelihood_for(noise, sensing_floor: float = 1e-4) -> Likelihood:
     """The per-TOA likelihood of a scenario's NoiseSpec (see the module docstring)."""
     if noise is None:
         raise ValueError("likelihood_for: the tracker needs the scenario's noise model "

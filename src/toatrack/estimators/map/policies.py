@@ -1,0 +1,249 @@
+"""The MAP tracker's decisions, each a small object with a typed result.
+
+* `PredictionGate`: every row's normal score at the prediction (its variance included);
+  rows beyond `glitch_gate` are rejected ("glitch" early, "outlier" late), and an emitter
+  with too many of them has jumped (a lost track, not a manoeuvre).
+* `PosteriorGate`: the worst row at the MAP beyond `outlier_gate` is dropped, one at a
+  time, never below min_anchors rows of an emitter.
+* `InnovationTest`: each emitter's normalised innovation (its data-only fix against the
+  prediction); above `innovation_gate`^2 x m the track is suspected lost.
+* `ManeuverAdaptation`: the target's innovation above its `maneuver_quantile` scales the
+  prediction's target block by innovation / m (a fading factor).
+* `RestartPolicy`: a re-started track replaces the current one only if it explains the
+  rows better by `restart_margin`.
+* `LinkDetector`: an exponential average of each link's normal score; a persistent extra
+  range leaves the link out ("nlos"; "bias" for a persistent early one if enabled).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from .rows import Link, Rows
+from .settings import MapSettings
+from .solver import MapSolver
+from .state import StateLayout
+
+_SCORE_CLIP = 4.0  # normal scores are clipped here before averaging (a glitch is one vote)
+
+
+def count(rejected: dict[str, int], why: str, n: int = 1) -> None:
+    """Add n rejections for reason `why`."""
+    rejected[why] = rejected.get(why, 0) + n
+
+
+# --------------------------------------------------------------------------- the gates
+
+
+@dataclass(frozen=True, eq=False)
+class GateOutcome:
+    """What the prediction gate decided."""
+
+    keep: np.ndarray  # (n,) rows kept
+    offsets: np.ndarray  # (E,) each emitter's offset at the prediction
+    rejected: dict[str, int]
+    kept: dict[int, int]  # emitter index -> rows it had before the gate
+    failed: dict[int, int]  # emitter index -> rows that failed it
+    jumped: bool  # some emitter's share of failing rows says its track is lost
+
+
+@dataclass(frozen=True)
+class PredictionGate:
+    glitch_gate: float
+    lost_fraction: float
+
+    def lost(self, failed: int, kept: int) -> bool:
+        """Too many of an emitter's rows failed a gate: its track is suspect."""
+        return failed >= 2 and failed > self.lost_fraction * kept
+
+    def apply(self, solver: MapSolver, rows: Rows, mu: np.ndarray, P: np.ndarray,
+              keep: np.ndarray) -> GateOutcome:
+        d, u = solver.geometry(rows, mu)
+        var = solver.row_variance(rows, u, P)
+        b, z = solver.offsets_gate(rows, d, var, keep, self.glitch_gate)
+        fail = (np.abs(z) > self.glitch_gate) & keep
+        kept = {int(e_i): int(((rows.emitter == e_i) & keep).sum())
+                for e_i in np.unique(rows.emitter)}
+        failed = {e_i: int((fail & (rows.emitter == e_i)).sum()) for e_i in kept}
+        jumped = any(self.lost(nf, kept[e_i]) for e_i, nf in failed.items())
+        rejected: dict[str, int] = {}
+        for i in np.flatnonzero(fail):
+            count(rejected, "glitch" if z[i] < 0 else "outlier")
+        return GateOutcome(keep & ~fail, b, rejected, kept, failed, jumped)
+
+
+@dataclass(frozen=True)
+class PosteriorGate:
+    outlier_gate: float
+    max_rejections: int
+    min_anchors: int
+
+    def worst(self, z: np.ndarray, rows: Rows, dropped: int) -> int | None:
+        """The row to drop next (the largest |score| beyond the gate), or None."""
+        if dropped >= self.max_rejections or len(rows) == 0:
+            return None
+        worst = int(np.argmax(np.abs(z)))
+        if abs(z[worst]) <= self.outlier_gate:
+            return None
+        e_w = rows.emitter[worst]
+        if int((rows.emitter == e_w).sum()) <= self.min_anchors and not rows.phi[worst]:
+            return None
+        return worst
+
+
+# --------------------------------------------------------------------------- innovations
+
+
+@dataclass(frozen=True)
+class InnovationTest:
+    """Normalised innovation of each emitter's position: the data-only fix, one Newton
+    step from the MAP (x_data - x_map = I_data^-1 Lambda (x_map - mu) on the positions,
+    offsets and velocity marginalised), against the prediction: nu^T (P_pos + I_data^-1)^-1
+    nu, per position slot present in the rows."""
+
+    innovation_gate: float
+    layout: StateLayout
+
+    def nis(self, H: np.ndarray, Lam: np.ndarray, xs: np.ndarray, mu: np.ndarray,
+            P: np.ndarray, rows: Rows) -> dict[int, float]:
+        L = self.layout
+        m, ns, nb = L.m, L.ns, L.vc
+        Hd = H.copy()
+        Hd[:ns, :ns] -= Lam
+        pos = np.arange(nb)
+        rest = np.arange(nb, H.shape[0])
+        try:  # data information on the positions (offsets eliminated; v carries none)
+            Ipos = Hd[np.ix_(pos, pos)] - Hd[np.ix_(pos, rest)] @ np.linalg.solve(
+                Hd[np.ix_(rest, rest)] + 1e-9 * np.eye(len(rest)), Hd[np.ix_(rest, pos)])
+            Ppos = P[:nb, :nb]
+            dx = (xs - mu)[:nb]
+            nu = dx + np.linalg.solve(Ipos + 1e-9 * np.eye(nb), np.linalg.solve(Ppos, dx))
+            Rpos = np.linalg.inv(Ipos + 1e-9 * np.eye(nb))
+        except np.linalg.LinAlgError:
+            return {}
+        out: dict[int, float] = {}
+        for sl in set(rows.slot_e.tolist()):
+            b = slice(sl * m, (sl + 1) * m)
+            Sig = Ppos[b, b] + Rpos[b, b]
+            try:
+                out[sl] = float(nu[b] @ np.linalg.solve(Sig, nu[b]))
+            except np.linalg.LinAlgError:
+                continue
+        return out
+
+    def lost(self, nis: dict[int, float]) -> bool:
+        """Some emitter's innovation beyond the gate."""
+        g2 = self.innovation_gate ** 2 * self.layout.m
+        return any(v > g2 for v in nis.values())
+
+
+@dataclass(frozen=True, eq=False)
+class ManeuverOutcome:
+    P: np.ndarray | None  # the inflated prediction covariance, or None (not inflated)
+    lost: bool  # the innovation is beyond the lost-track gate: left to the restart
+
+
+@dataclass(frozen=True)
+class ManeuverAdaptation:
+    """Adaptive process noise (a fading factor): when the target's normalised innovation
+    q (chi-square, m dof, under the motion model) exceeds its `quantile`, the prediction's
+    target block (position, velocity and their cross-covariances) is scaled by q / m, the
+    moment estimate of the missing process noise, so a turn the CV model did not predict is
+    followed by the data instead of being fitted as outlying rows. An innovation beyond the
+    lost-track gate is not inflated but left to the restart."""
+
+    quantile: float
+    test: InnovationTest
+
+    def adapt(self, nis: dict[int, float], P: np.ndarray) -> ManeuverOutcome:
+        L = self.test.layout
+        q = nis.get(0)
+        if q is None:
+            return ManeuverOutcome(None, False)
+        if q > self.test.innovation_gate ** 2 * L.m:
+            return ManeuverOutcome(None, True)
+        if self.quantile >= 1.0 or q <= stats.chi2.ppf(self.quantile, L.m):
+            return ManeuverOutcome(None, False)
+        scale = np.ones(L.ns)
+        scale[L.target_block] = np.sqrt(q / L.m)
+        Pn = P * scale[:, None] * scale[None, :]
+        return ManeuverOutcome(0.5 * (Pn + Pn.T), False)
+
+
+# --------------------------------------------------------------------------- restart
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """A re-started track replaces the current one when its rows' truncated squared
+    normal scores are lower by more than `margin`."""
+
+    margin: float
+
+    def better(self, candidate_cost: float, current_cost: float) -> bool:
+        return candidate_cost + self.margin < current_cost
+
+
+# --------------------------------------------------------------------------- links
+
+
+@dataclass
+class LinkDetector:
+    """Each link's exponential average (weight `memory`) of its normal score at the
+    posterior; a link whose average exceeds `on` (one-sided unless `early`) is left out
+    until it falls below `off`; at least min_anchors + 1 rows per emitter stay and at most
+    `max_share` of them are left out (the largest averages first)."""
+
+    memory: float
+    on: float
+    off: float
+    early: bool
+    max_share: float
+    min_anchors: int
+    average: dict[Link, float] = field(default_factory=dict)
+    flagged: set[Link] = field(default_factory=set)
+
+    @classmethod
+    def from_settings(cls, S: MapSettings, min_anchors: int) -> LinkDetector:
+        return cls(S.bias_memory, S.bias_on, S.bias_off, S.flag_early_links,
+                   S.max_flagged_share, min_anchors)
+
+    def reset(self) -> None:
+        self.average.clear()
+        self.flagged.clear()
+
+    def leave_out(self, rows: Rows) -> tuple[np.ndarray, dict[str, int]]:
+        """(rows kept, rejections by reason) after leaving the flagged links out."""
+        keep = np.ones(len(rows), bool)
+        rejected: dict[str, int] = {}
+        flagged = np.array([k in self.flagged for k in rows.key], bool)
+        if not flagged.any():
+            return keep, rejected
+        for e_i in np.unique(rows.emitter[flagged]):
+            sel = rows.emitter == e_i
+            n_e = int(sel.sum())
+            room = min(n_e - (self.min_anchors + 1), int(self.max_share * n_e))
+            cand = np.flatnonzero(sel & flagged)
+            if room < len(cand):
+                order = np.argsort([-abs(self.average.get(rows.key[i], 0.0)) for i in cand])
+                cand = cand[order[:max(room, 0)]]
+            for i in cand:
+                keep[i] = False
+                count(rejected, "nlos" if self.average.get(rows.key[i], 0.0) > 0 else "bias")
+        return keep, rejected
+
+    def update(self, keys: tuple[Link, ...], z: np.ndarray) -> None:
+        """Each link's average of its (clipped) normal score at the posterior; flag /
+        un-flag."""
+        a = self.memory
+        for key, zi in zip(keys, np.clip(z, -_SCORE_CLIP, _SCORE_CLIP).tolist(), strict=True):
+            s = (1.0 - a) * self.average.get(key, 0.0) + a * zi
+            self.average[key] = s
+            if key in self.flagged:
+                if abs(s) < self.off:
+                    self.flagged.discard(key)
+            elif s > self.on or (self.early and -s > self.on):
+                self.flagged.add(key)

@@ -1,0 +1,90 @@
+"""[estimator.map]: the MAP tracker's settings (one typed table; every field documented).
+
+The policies of the tracker (policies.py) read their own fields of it; the anchoring
+SDP's settings are a sub-table copied from the scenario's [estimator.sdp] unless given.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+
+from ..sdp import SdpSettings
+
+_M = msgspec.Meta
+
+
+class MapSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """[estimator.map]: the MAP tracker (its SDP anchor's settings in [estimator.map.sdp],
+    copied from the scenario's [estimator.sdp] unless given)."""
+
+    process_noise: Annotated[
+        Annotated[float, _M(gt=0)] | Literal["kalman"],
+        _M(description="target CV process noise PSD (m^2/s^3); \"kalman\": the Kalman "
+           "baseline's (tuned) value, the one the PCRB uses, times process_noise_scale")
+    ] = "kalman"
+    process_noise_scale: Annotated[float, _M(gt=0, description=(
+        "with process_noise = \"kalman\": the factor on the Kalman's value (1/3: better "
+        "than 1 and 1/9 on tuning seeds 1000-1003 of examples 1 and 4 by 0.3-0.5 dB; the "
+        "filter's sharper fixes want a stiffer motion model)"))] = 1.0 / 3.0
+    mobile_process_noise: Annotated[float, _M(gt=0, description=(
+        "mobile position random walk around the commanded motion (m^2/s)"))] = 1e-4
+    initial_position_std: Annotated[float, _M(gt=0, description=(
+        "std of a track (re)started from an SDP fix (m)"))] = 2.0
+    initial_velocity_std: Annotated[float, _M(gt=0, description=(
+        "std of a new track's velocity, 0 mean (m/s)"))] = 1.0
+    initial_mobile_std: Annotated[float, _M(gt=0, description=(
+        "std of the mobiles' known deployment positions (m)"))] = 0.1
+    use_phi: Annotated[bool, _M(description=(
+        "use the mobiles' TOAs of the target (phi rows)"))] = True
+    iterations: Annotated[int, _M(ge=1, le=100, description=(
+        "Gauss-Newton iterations per fit at most"))] = 12
+    tolerance: Annotated[float, _M(gt=0, description=(
+        "a fit stops when its step is shorter than this (m); that last step is taken "
+        "without a new evaluation"))] = 1e-2
+    sensing_floor: Annotated[float, _M(gt=0, description=(
+        "floor of the sensing std in the likelihood (m): keeps a noise-free scene "
+        "well-posed"))] = 1e-4
+    glitch_gate: Annotated[float, _M(gt=0, description=(
+        "prediction gate: |normal score| of a row's residual at the prediction (its "
+        "variance included) above this rejects it"))] = 6.0
+    outlier_gate: Annotated[float, _M(gt=0, description=(
+        "posterior gate: |normal score| at the MAP above this rejects the row (the worst "
+        "first) and the fit resumes"))] = 4.5
+    max_rejections: Annotated[int, _M(ge=0, description=(
+        "posterior-gate rejections per epoch at most"))] = 3
+    lost_fraction: Annotated[float, _M(gt=0, le=1, description=(
+        "an emitter whose share of rows failing the prediction or posterior gate exceeds "
+        "this is suspected lost: re-started from a prior-free fix (SDP or TDOA) if that "
+        "explains more rows"))] = 0.3
+    innovation_gate: Annotated[float, _M(gt=0, description=(
+        "lost-track test: an emitter whose normalised innovation (the data-only position "
+        "fix against the prediction) exceeds this^2 x dimension is suspected lost"))] = 3.5
+    maneuver_quantile: Annotated[float, _M(gt=0, le=1, description=(
+        "adaptive process noise: when the target's normalised innovation (data-only fix "
+        "against the prediction, chi-square with m dof) exceeds this quantile, the "
+        "prediction's target covariance is scaled by innovation / m and the MAP refitted "
+        "(a turn the CV model missed); 1 turns it off"))] = 0.99
+    restart_margin: Annotated[float, _M(ge=0, description=(
+        "a suspected track is re-started from a prior-free fix (SDP or TDOA) when that lowers "
+        "the rows' truncated squared normal scores by more than this"))] = 8.0
+    bias_memory: Annotated[float, _M(gt=0, le=1, description=(
+        "link detector: weight of the newest normal score in each link's average"))] = 0.2
+    bias_on: Annotated[float, _M(gt=0, description=(
+        "link detector: a link whose average normal score exceeds this is left out; 9 "
+        "stationary stds of the average at the default memory (1.5 fed back on the 3-D "
+        "NLOS room: clean links looked biased next to a pulled track)"))] = 3.0
+    flag_early_links: Annotated[bool, _M(description=(
+        "link detector: also leave out links with a persistent negative residual "
+        "(\"bias\"); off: only a persistent extra range (\"nlos\") is, since a clean link "
+        "looks early next to a track that an NLOS link pulls away"))] = False
+    max_flagged_share: Annotated[float, _M(ge=0, le=1, description=(
+        "link detector: at most this share of an emitter's rows is left out at once (the "
+        "links with the largest averages first): a biased track must not talk itself out "
+        "of the links that would correct it"))] = 0.25
+    bias_off: Annotated[float, _M(ge=0, description=(
+        "link detector: a left-out link returns when its average falls below this"))] = 0.5
+    sdp: Annotated[SdpSettings, _M(description=(
+        "the anchoring WMMA SDP's settings (default: the scenario's [estimator.sdp])"))] = \
+        msgspec.field(default_factory=SdpSettings)
