@@ -258,13 +258,15 @@ def test_signal_mid_run_leaves_a_complete_file(tmp_path, sig):
                             stderr=subprocess.PIPE, text=True, env={**os.environ})
     try:
         logged = -1
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60  # a loaded machine starts Python slowly
         while logged < 8 and time.monotonic() < deadline:
             line = proc.stdout.readline()
             if not line:
                 break
             logged = int(line)
-        assert logged >= 8, proc.stderr.read()
+        if logged < 8:  # kill first: reading its stderr while it still writes would hang
+            proc.kill()
+            pytest.fail(f"the child logged {logged + 1} epochs: {proc.communicate()[1]}")
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=20)
     finally:

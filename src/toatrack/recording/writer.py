@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import atexit
 import math
-import signal
 import time
 import weakref
 from collections import OrderedDict
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -28,50 +27,16 @@ from ..model import TARGET_ID
 from ..scoring import Join, Scored, estimate_parts
 from . import layout as L
 from .blueprint import default_blueprint
+from .closing import install_close_on_signal
 from .columns import Archetypes, Columns
+from .events import RateLimit, StatusEvents
+from .styles import Styler
+from .viewer import DEFAULT_VIEWER_PORT, spawn_viewer, viewer_url
 
 if TYPE_CHECKING:
     from .. import model
 
 _LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
-DEFAULT_VIEWER_PORT = 9876  # rerun's own default: `--view` reuses a viewer already there
-
-
-def viewer_url(port: int) -> str:
-    return f"rerun+http://127.0.0.1:{int(port)}/proxy"
-
-
-def spawn_viewer(port: int = DEFAULT_VIEWER_PORT, headless: bool = False) -> tuple[int | None, str]:
-    """Start the pinned viewer (this environment's `rerun`) listening on 127.0.0.1:port,
-    unless one already listens there; (its pid or None, its gRPC URL). Detached: it stays
-    open after the run. Rerun's own spawn, with the bind address kept to loopback."""
-    import rerun_bindings
-
-    from .files import rerun_executable
-
-    pid = rerun_bindings.spawn(
-        port=int(port), executable_path=rerun_executable(), hide_welcome_screen=True,
-        detach_process=not headless, headless=headless,
-        extra_args=["--bind", "127.0.0.1"], extra_env=[("RERUN_APP_ONLY", "true")],
-    )
-    return pid, viewer_url(port)
-
-
-class _RateLimit:
-    """At most one line per `every` epochs per key; the next line counts the ones not shown."""
-
-    def __init__(self, every: int) -> None:
-        self.every = max(1, int(every))
-        self._state: dict[str, list[int]] = {}  # key -> [epoch of the last line, suppressed]
-
-    def allow(self, key: str, epoch: int) -> tuple[bool, int]:
-        st = self._state.get(key)
-        if st is None or epoch - st[0] >= self.every:
-            hidden = st[1] if st is not None else 0
-            self._state[key] = [epoch, 0]
-            return True, hidden
-        st[1] += 1
-        return False, 0
 
 
 class RunRecording:
@@ -143,17 +108,14 @@ class RunRecording:
         self._est_wall: OrderedDict[int, float | None] = OrderedDict()
         self._history = max(1, int(history))
         self._closed = False
-        self._styled: set[str] = set()
         self._toa_paths: dict[tuple[str, str], str] = {}
         self._last_point: dict[str, np.ndarray] = {}
         self._latest_estimate: dict[str, np.ndarray] = {}
         self._last_epoch = 0
         self._modes: dict[str, str] = {}
-        self._limit = _RateLimit(self._late_every)
-        self._last_status = "ok"
+        self._limit = RateLimit(self._late_every)
+        self._status = StatusEvents(self._late_every)
         self._status_values: tuple | None = None
-        self._status_logged_epoch: int | None = None
-        self._status_suppressed = 0
         self._late_total = 0
         self.counts = {"truth": 0, "toa": 0, "estimate": 0, "command": 0, "event": 0}
 
@@ -163,6 +125,8 @@ class RunRecording:
             batcher_config=rr.ChunkBatcherConfig(flush_tick=float(flush_tick_s)),
         )
         self._rec.set_log_time_enabled(False)
+        self._styler = Styler(self._rec, self._arch, dimension)
+        self._styled = self._styler.styled  # the paths styled so far (a shared set)
         if blueprint is None:
             blueprint = default_blueprint(dimension, mobile_ids)
         sinks: list = [rr.FileSink(str(self.path), write_footer=write_footer)]
@@ -219,70 +183,6 @@ class RunRecording:
     def _scalar(self, path: str, epoch: int, wall: float | None, x: float) -> None:
         self._row(path, "scalar", epoch, wall, float(x))
 
-    def _style_once(self, path: str, *archetypes) -> None:
-        # callers on hot paths test `path not in self._styled` first: building the archetype
-        # costs more than logging it
-        if path not in self._styled:
-            self._styled.add(path)
-            self._rec.log(path, *archetypes, static=True)
-
-    def _style_series(self, path: str, color, name: str) -> None:
-        if path not in self._styled:
-            self._style_once(path, rr.SeriesLines(colors=[color], names=[name]))
-
-    def _style_emitter(self, emitter: str) -> None:
-        base = L.world_path(emitter)
-        if base + "/truth" in self._styled:
-            return
-        c_truth, c_est = L.emitter_colors(emitter)
-        label = L.emitter_label(emitter)
-        P, S = self._arch.Points, self._arch.Strips
-        self._style_once(base + "/truth", P.from_fields(
-            colors=[c_truth], radii=[L.POINT_TRUTH], labels=[f"{label} (truth)"],
-            show_labels=False))
-        self._style_once(base + "/estimate", P.from_fields(
-            colors=[c_est], radii=[L.POINT_ESTIMATE], labels=[f"{label} (estimate)"],
-            show_labels=False))
-        self._style_once(base + "/truth_trail",
-                         S.from_fields(colors=[c_truth], radii=[L.LINE_TRUTH]))
-        self._style_once(base + "/estimate_trail",
-                         S.from_fields(colors=[c_est], radii=[L.LINE_ESTIMATE]))
-        self._style_once(L.error_path(emitter),
-                         rr.SeriesLines(colors=[c_est], names=[f"{label} error"]))
-        kind, _, index = emitter.partition("/")
-        if kind == "mobile":
-            self._style_once(L.range_path(int(index)), rr.SeriesLines(
-                colors=[c_est], names=[f"mobile {index} range (estimated)"]))
-            self._style_once(L.true_range_path(int(index)), rr.SeriesLines(
-                colors=[c_truth], names=[f"mobile {index} range (true)"]))
-            self._style_once(base + "/command", self._arch.Arrows.from_fields(
-                colors=[c_truth], radii=[L.LINE_ESTIMATE]))
-
-    def _style_extras(self, emitter: str) -> None:
-        """Styling of the covariance, SDP fix and NEES entities (trackers that have them)."""
-        base = L.world_path(emitter)
-        if base + "/sdp" in self._styled:
-            return
-        c_truth, c_est = L.emitter_colors(emitter)
-        label = L.emitter_label(emitter)
-        self._style_once(base + "/sdp", self._arch.Points.from_fields(
-            colors=[L.SDP_COLOR], radii=[L.POINT_SDP], labels=[f"{label} (SDP fix)"],
-            show_labels=False))
-        if self.dimension == 3:
-            self._style_once(base + "/covariance", rr.Ellipsoids3D.from_fields(
-                colors=[c_est + (120,)], line_radii=[L.LINE_COVARIANCE],
-                fill_mode="MajorWireframe"))
-        else:
-            self._style_once(base + "/covariance", self._arch.Strips.from_fields(
-                colors=[c_est + (160,)], radii=[L.LINE_COVARIANCE]))
-        light = tuple(int(round(c + 0.6 * (255 - c))) for c in c_est)
-        self._style_once(L.bound_path(emitter), rr.SeriesLines(
-            colors=[light], names=[f"{label} 2-sigma (tracker)"]))
-        self._style_once(L.sdp_error_path(emitter), rr.SeriesLines(
-            colors=[L.SDP_COLOR], names=[f"{label} error (SDP fix)"]))
-        self._style_once(L.nees_path(emitter), rr.SeriesLines(
-            colors=[c_est], names=[f"{label} NEES"]))
-
     def _trail(self, path: str, epoch: int, wall: float | None, point: np.ndarray) -> None:
         prev = self._last_point.get(path)
         self._last_point[path] = point
@@ -291,7 +191,7 @@ class RunRecording:
     def _log_scored(self, s: Scored, wall: float | None) -> None:
         self._scalar(L.error_path(s.emitter), s.epoch, wall, s.error_m)
         if s.sigma_m is not None or s.sdp_error_m is not None or s.nees is not None:
-            self._style_extras(s.emitter)
+            self._styler.extras(s.emitter)
         if s.sigma_m is not None:
             self._scalar(L.bound_path(s.emitter), s.epoch, wall, L.COVARIANCE_SIGMAS * s.sigma_m)
         if s.sdp_error_m is not None:
@@ -376,12 +276,12 @@ class RunRecording:
                                             sent=wall_time or time.time())
             self.log_message(message, wall_time=wall_time)
         base = L.world_path(emitter)
-        self._style_emitter(emitter)
+        self._styler.emitter(emitter)
         self._row(base + "/truth", "point", epoch, wall_time, p)
         self._trail(base + "/truth_trail", epoch, wall_time, p)
         if self.capture_radius and emitter == TARGET_ID and self.dimension == 2:
             if L.CAPTURE_ZONE not in self._styled:
-                self._style_once(L.CAPTURE_ZONE, self._arch.Strips.from_fields(
+                self._styler.once(L.CAPTURE_ZONE, self._arch.Strips.from_fields(
                     colors=[L.CAPTURE_COLOR], radii=[L.LINE_ESTIMATE]))
             self._row(L.CAPTURE_ZONE, "strip", epoch, wall_time,
                       p + self.capture_radius * L.UNIT_CIRCLE)
@@ -404,7 +304,7 @@ class RunRecording:
         if path is None:
             path = self._toa_paths[(receiver, emitter)] = L.toa_path(receiver, emitter)
         if path not in self._styled:
-            self._style_once(path, rr.SeriesLines(names=[f"{receiver} <- {emitter}"]))
+            self._styler.once(path, rr.SeriesLines(names=[f"{receiver} <- {emitter}"]))
         self._scalar(path, epoch, wall_time, toa)
         self.counts["toa"] += 1
         if late:
@@ -444,12 +344,12 @@ class RunRecording:
         for emitter, pos, cov, sdp in estimate_parts(estimate):
             p = self._vec(pos)
             base = L.world_path(emitter)
-            self._style_emitter(emitter)
+            self._styler.emitter(emitter)
             self._row(base + "/estimate", "point", epoch, w, p)
             self._trail(base + "/estimate_trail", epoch, w, p)
             self._latest_estimate[emitter] = p
             if cov is not None or sdp is not None:
-                self._style_extras(emitter)
+                self._styler.extras(emitter)
             if cov is not None:
                 self._covariance(base, epoch, w, p, cov)
             if sdp is not None:
@@ -460,18 +360,18 @@ class RunRecording:
         for s in self._join.estimate(epoch, estimate):
             self._log_scored(s, w)
         if latency_s is not None:
-            self._style_series(L.LATENCY, L.LATENCY_COLOR, "fusion latency")
+            self._styler.series(L.LATENCY, L.LATENCY_COLOR, "fusion latency")
             self._scalar(L.LATENCY, epoch, w, 1e3 * float(latency_s))
         spath = L.solve_path(estimate.estimator)
         if spath not in self._styled:
             n = len([s for s in self._styled if s.startswith("metrics/solve_time/")])
-            self._style_series(spath, L.SOLVE_PALETTE[n % len(L.SOLVE_PALETTE)],
+            self._styler.series(spath, L.SOLVE_PALETTE[n % len(L.SOLVE_PALETTE)],
                                "solve " + spath.rsplit("/", 1)[1])
         self._scalar(spath, epoch, w, 1e3 * float(estimate.solve_s))
         self._scalar(L.N_TOA, epoch, w, float(estimate.n_toa))
         self._log_rejected(epoch, w, estimate.rejected)
         if self.capture_radius is not None and estimate.mobiles:
-            self._style_series(L.CAPTURE_RADIUS, L.TARGET_COLOR_TRUTH, "capture radius")
+            self._styler.series(L.CAPTURE_RADIUS, L.TARGET_COLOR_TRUTH, "capture radius")
             self._scalar(L.CAPTURE_RADIUS, epoch, w, self.capture_radius)
         status = (estimate.status, estimate.estimator, int(estimate.iterations),
                   ",".join(estimate.missing), estimate.detail or "")
@@ -480,7 +380,9 @@ class RunRecording:
             self._row(L.STATUS, "any", epoch, w, dict(zip(
                 ("status", "estimator", "iterations", "missing", "detail"), status,
                 strict=True)))
-        self._status_event(epoch, w, estimate)
+        line = self._status.line(epoch, estimate)
+        if line is not None:
+            self._text(epoch, w, *line)
         self.counts["estimate"] += 1
 
     def _log_rejected(self, epoch: int, wall, rejected: dict[str, int]) -> None:
@@ -490,7 +392,7 @@ class RunRecording:
             path = L.rejected_path(why)
             if path not in self._styled:
                 i = len([s for s in self._styled if s.startswith("metrics/rejected/")])
-                self._style_series(path, L.REJECT_PALETTE[i % len(L.REJECT_PALETTE)],
+                self._styler.series(path, L.REJECT_PALETTE[i % len(L.REJECT_PALETTE)],
                                    f"rejected: {why}")
             self._scalar(path, epoch, wall, float(n))
             ok, hidden = self._limit.allow("rejected " + why, epoch)
@@ -498,26 +400,6 @@ class RunRecording:
                 more = f" (+{hidden} more epochs not shown)" if hidden else ""
                 self._text(epoch, wall, f"epoch {epoch}: {n} TOA(s) rejected: {why}{more}",
                            "WARN")
-
-    def _status_event(self, epoch: int, wall, estimate: model.Estimate) -> None:
-        status = estimate.status
-        changed = status != self._last_status
-        if status == "ok":
-            if changed:
-                self._text(epoch, wall, f"epoch {epoch}: status back to ok", "INFO")
-        elif (changed or self._status_logged_epoch is None
-              or epoch - self._status_logged_epoch >= self._late_every):
-            miss = f"; missing {', '.join(estimate.missing)}" if estimate.missing else ""
-            why = f"; {estimate.detail}" if estimate.detail else ""
-            more = (f" (+{self._status_suppressed} similar epochs not shown)"
-                    if self._status_suppressed and not changed else "")
-            self._text(epoch, wall, f"epoch {epoch}: estimate {status} ({estimate.n_toa} "
-                                    f"TOAs{miss}{why}){more}", "WARN")
-            self._status_logged_epoch = epoch
-            self._status_suppressed = 0
-        else:
-            self._status_suppressed += 1
-        self._last_status = status
 
     def log_command(self, epoch: int, cmd: model.VelocityCommand,
                     wall_time: float | None = None) -> None:
@@ -527,7 +409,7 @@ class RunRecording:
             return
         epoch = int(epoch)
         k = L.mobile_index(cmd.mobile)
-        self._style_emitter(cmd.mobile)
+        self._styler.emitter(cmd.mobile)
         v = self._vec(cmd.velocity)
         origin = self._latest_estimate.get(cmd.mobile)
         if origin is None:
@@ -601,6 +483,11 @@ class RunRecording:
     def rows_sent(self) -> int:
         return self._cols.sent_rows
 
+    @property
+    def chunks_sent(self) -> int:
+        """send_columns calls so far: about the chunks the footer will list."""
+        return self._cols.sent_calls
+
     def __enter__(self) -> RunRecording:
         return self
 
@@ -608,37 +495,5 @@ class RunRecording:
         self.close()
 
 
-# ------------------------------------------------------------------------------ signals
-
-
-def install_close_on_signal(
-    rec: RunRecording,
-    signals: Iterable[int] = (signal.SIGTERM, signal.SIGINT),
-) -> Callable[[], None]:
-    """On SIGTERM/SIGINT close `rec` (so the file is complete), then behave as before: call the
-    previous Python handler if there was one (SIGINT's default raises KeyboardInterrupt), else
-    raise SystemExit(128 + signum) so `finally` blocks (e.g. closing a Zenoh session) run.
-
-    Must be called from the main thread. Returns a function that restores the old handlers.
-    """
-    previous: dict[int, Any] = {}
-
-    def handler(signum, frame):
-        rec.close(stop={"reason": "signal", "signal": int(signum)})
-        prev = previous.get(signum)
-        if callable(prev):
-            prev(signum, frame)
-        elif prev == signal.SIG_IGN:
-            return
-        else:
-            raise SystemExit(128 + signum)
-
-    for s in signals:
-        previous[s] = signal.getsignal(s)
-        signal.signal(s, handler)
-
-    def restore() -> None:
-        for s, prev in previous.items():
-            signal.signal(s, prev if prev is not None else signal.SIG_DFL)
-
-    return restore
+__all__ = ["DEFAULT_VIEWER_PORT", "RunRecording", "install_close_on_signal", "spawn_viewer",
+           "viewer_url"]

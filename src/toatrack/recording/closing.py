@@ -1,0 +1,43 @@
+"""Close a recording on SIGTERM / SIGINT, so the file is complete (its footer written)."""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .writer import RunRecording
+
+
+def install_close_on_signal(
+    rec: RunRecording,
+    signals: Iterable[int] = (signal.SIGTERM, signal.SIGINT),
+) -> Callable[[], None]:
+    """On SIGTERM/SIGINT close `rec` (so the file is complete), then behave as before: call the
+    previous Python handler if there was one (SIGINT's default raises KeyboardInterrupt), else
+    raise SystemExit(128 + signum) so `finally` blocks (e.g. closing a Zenoh session) run.
+
+    Must be called from the main thread. Returns a function that restores the old handlers.
+    """
+    previous: dict[int, Any] = {}
+
+    def handler(signum, frame):
+        rec.close(stop={"reason": "signal", "signal": int(signum)})
+        prev = previous.get(signum)
+        if callable(prev):
+            prev(signum, frame)
+        elif prev == signal.SIG_IGN:
+            return
+        else:
+            raise SystemExit(128 + signum)
+
+    for s in signals:
+        previous[s] = signal.getsignal(s)
+        signal.signal(s, handler)
+
+    def restore() -> None:
+        for s, prev in previous.items():
+            signal.signal(s, prev if prev is not None else signal.SIG_DFL)
+
+    return restore
