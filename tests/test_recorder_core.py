@@ -224,8 +224,11 @@ def test_after_a_kill_the_file_is_repaired_and_the_summary_rebuilt(tmp_path):
     verify(run_dir)
     assert (run_dir / "summary.json").exists() and (run_dir / "summary.png").exists()
     assert s["epochs_truth"] == 25
-    # the target had emitted up to epoch 29: the tail is missing, and why
-    assert rec["missing"] == {"recorder-killed": "25-29"}, rec
+    # the target had emitted up to epoch 29 of a 40-epoch run: the recorder did not end
+    # cleanly, so nothing says the run stopped early: the whole tail is missing, and why
+    # (it said "complete" up to the last epoch it heard of, issue 15)
+    assert rec["missing"] == {"recorder-killed": "25-39"}, rec
+    assert rec["epochs_expected"] == 40 and not rec["complete"]
     assert json.loads((run_dir / "summary.json").read_text())["recording"]["rebuilt"]
 
 

@@ -51,6 +51,7 @@ from .model import TARGET_ID
 from .scenario import ScenarioError, load_scenario
 from .services import topology
 from .services.anchor import JITTERS
+from .services.recorder.storage import EXIT_STORAGE  # ops: the recorder's storage fault
 
 MIN_ESTIMATED = 0.95  # fraction of the epochs a completed run has estimates for
 RECORDER_GRACE_S = transport.RECORDER_EXIT_DEADLINE_S + 1.0  # SIGTERM -> SIGKILL, recorder
@@ -257,13 +258,17 @@ class Runner:
         self._subs: list = []
         self._poller: threading.Thread | None = None
         self._stopping_fatal = ""  # a death that ends the run (the clock, no restarts left)
+        self.log_error: str | None = None  # launch.log could not be written (ops: 15.4)
 
     # -- output
     def say(self, name: str, line: str) -> None:
         text = f"[{name}] {line.rstrip()}"
         with self._log_lock:
-            if not self._log_file.closed:
-                self._log_file.write(text + "\n")
+            if not self._log_file.closed and self.log_error is None:
+                try:
+                    self._log_file.write(text + "\n")
+                except OSError as exc:  # a full disk: the log stops, the run goes on
+                    self.log_error = f"launch.log incomplete ({exc.strerror or exc})"
             if self._echo is not None:
                 self._echo(text)
 
@@ -665,6 +670,17 @@ class Runner:
         policy = c.spec.restart
         why = exit_reason(rc)
         last = next((ln for ln in reversed(c.tail) if ln.strip()), "")
+        if c.spec.service == "recorder" and rc == EXIT_STORAGE:
+            # ops, issue 15.4: a full disk (or another write error) ended the recording;
+            # a restart would meet the same disk: the run ends, the recorder's line says why
+            line = _strip_log_prefix(last).split(": ", 1)[-1]
+            self.incidents.append({"t": round(time.time() - (self.t_start or self.t_created), 3),
+                                   "epoch": self.current_epoch(), "kind": "storage-error",
+                                   "process": c.name, "exit": why, "last_line": line,
+                                   "restarted": False})
+            c.down_since = time.time()
+            self._stopping_fatal = f"the recorder stopped: {line}"
+            return
         restart = policy == topology.ALWAYS or (policy == topology.ON_FAILURE and rc != 0)
         detail = {"kind": "died", "process": c.name, "exit": why, "policy": policy,
                   "last_line": _strip_log_prefix(last)}
@@ -876,7 +892,10 @@ class Runner:
             self._poller.join(timeout=2.0)
         self.phase = "stopped"
         with self._log_lock:
-            self._log_file.close()
+            try:
+                self._log_file.close()
+            except OSError as exc:  # its last lines could not be flushed (a full disk)
+                self.log_error = self.log_error or f"launch.log incomplete ({exc.strerror})"
 
     def summary(self) -> dict | None:
         path = self.run_dir / "summary.json"
@@ -926,13 +945,20 @@ class Runner:
             "argv": argv,
         }
 
-    def write_record(self, rec: dict) -> None:
+    def write_record(self, rec: dict) -> str | None:
+        """launch.json, atomically; on a write error no file (nor an empty .tmp) is left
+        and the error is returned, for the console to name."""
         tmp = self.run_dir / (RECORD + ".tmp")
         try:
             tmp.write_text(json.dumps(rec, indent=2, default=str))
             tmp.replace(self.run_dir / RECORD)
-        except OSError:
-            pass
+        except OSError as exc:
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass
+            return f"{RECORD} not written ({exc.strerror or exc})"
+        return None
 
 
 def _strip_log_prefix(line: str) -> str:
@@ -1164,10 +1190,13 @@ def main(argv: list[str] | None = None) -> int:
     restarted = any(i.get("kind") == "died" for i in runner.incidents)
     status = ("incomplete" if reason else "completed")
     code = EXIT_INCOMPLETE if reason else (EXIT_RESTARTED if restarted else EXIT_OK)
-    runner.write_record(runner.record(status, reason, code, argv))
+    unwritten = runner.write_record(runner.record(status, reason, code, argv))
     rec = runner.record(status, reason, code, argv)
     for n in notes:
         console.note(n)
+    for problem in (unwritten, runner.log_error):  # a full disk: name what is missing
+        if problem:
+            console.error(f"toatrack launch: {problem}")
     if summary is None:
         if runner.t_ready is not None:
             console.error(f"toatrack launch: no summary in {runner.run_dir}")

@@ -19,7 +19,7 @@ from pathlib import Path
 from ... import messages
 from ...recording import files
 from ...recording import layout as L
-from . import RunSummary, SegmentState, build_summary, write_png, write_summary
+from .summary import RunSummary, SegmentState, build_summary, write_png, write_summary
 
 
 @dataclass
@@ -32,6 +32,16 @@ class RecordingData:
     truths: list[tuple[int, messages.Emission]] = field(default_factory=list)
     estimates: list[messages.EstimateMsg] = field(default_factory=list)
     unreadable: int = 0  # message rows that did not decode
+    # what the segments hold, for a restarted recorder's dedupe of the caches' history:
+    # (receiver, emitter, epoch) of every TOA, (mobile, epoch) of every command
+    toas: set[tuple[str, str, int]] = field(default_factory=set)
+    commands: set[tuple[str, int]] = field(default_factory=set)
+
+    def known(self) -> dict[str, set]:
+        """Per kind, the identities of the messages on disk (RecorderCore's dedupe)."""
+        return {messages.TOA: set(self.toas), messages.COMMAND: set(self.commands),
+                messages.EMISSION: {(em.emitter, em.epoch) for _, em in self.truths},
+                messages.ESTIMATE: {(e.epoch, e.sent) for e in self.estimates}}
 
     def replay_into(self, rs: RunSummary) -> None:
         for seg, em in self.truths:
@@ -68,6 +78,19 @@ def _readable_copy(seg: Path, tmpdir: Path) -> Path:
         return copy
 
 
+def _note_rows(data: RecordingData, src: Path) -> None:
+    """The TOAs (toa/<receiver>/<emitter>) and commands (world/mobile/<k>/command) of a
+    segment, by epoch."""
+    for entity, epochs in files.read_entities([src]).items():
+        parts = entity.split("/")
+        if parts[0] == "toa" and len(parts) == 5:
+            receiver, emitter = "/".join(parts[1:3]), "/".join(parts[3:5])
+            data.toas.update((receiver, emitter, j) for j in epochs)
+        elif entity.startswith("world/mobile/") and entity.endswith("/command"):
+            mobile = "/".join(parts[1:3])
+            data.commands.update((mobile, j) for j in epochs)
+
+
 def read_recording(path) -> RecordingData:
     """Every segment of the recording at `path` (a segment, the first one, or the run
     directory), a damaged one read through a repaired copy."""
@@ -99,6 +122,7 @@ def read_recording(path) -> RecordingData:
                     data.truths.append((index, msg))
                 elif isinstance(msg, messages.EstimateMsg):
                     data.estimates.append(msg)
+            _note_rows(data, src)
             if state is None:
                 state = SegmentState(index=index, path=str(seg))
             state.index, state.path = index, str(seg)

@@ -1,0 +1,73 @@
+"""Per-key rate limits in front of the recorder: a flood on one key costs the run nothing.
+
+Every data key of a run carries one message per epoch (an anchor's TOA of one emitter, a
+truth, an estimate, a command). A participant with a legitimate certificate may still
+flood its own keys (a faulty or compromised anchor: issue 15 measured 5,000 Toa/s): the
+recorder would decode, keep and write every one, and the run would lose its CPU. A token
+bucket per key lets `per_epoch` messages per epoch through, with a burst of `burst` (a
+restarted fusion re-publishes up to a window of estimates at once, a restarted recorder
+receives a window of history per key); what exceeds it is dropped before it is decoded,
+counted per key (summary.json `recording.rate_limited`) and under the reason
+"rate-limited" of its kind.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from ... import messages
+
+PER_EPOCH = 3.0  # messages per key and epoch let through (the normal rate is 1)
+BURST = 2 * messages.EPOCH_WINDOW
+MAX_KEYS = 4096  # distinct keys tracked; further ones share one bucket
+OVERFLOW = "(other keys)"
+
+
+class KeyRates:
+    """Token buckets per key: `rate` tokens a second, at most `burst` (thread-safe)."""
+
+    def __init__(self, rate_hz: float, burst: float = BURST, max_keys: int = MAX_KEYS) -> None:
+        self.rate = float(rate_hz)
+        self.burst = float(burst)
+        self.max_keys = int(max_keys)
+        self._buckets: dict[str, list[float]] = {}  # key -> [tokens, last refill]
+        self._lock = threading.Lock()
+        self.dropped: dict[str, int] = {}
+
+    @classmethod
+    def per_epoch(cls, epoch_wall_s: float, per_epoch: float = PER_EPOCH,
+                  burst: float = BURST) -> KeyRates | None:
+        """Buckets for `per_epoch` messages per epoch of `epoch_wall_s` seconds; None (no
+        limit) when per_epoch <= 0 or the epoch's wall time is unknown."""
+        if per_epoch <= 0 or epoch_wall_s <= 0:
+            return None
+        return cls(per_epoch / epoch_wall_s, burst)
+
+    @property
+    def enabled(self) -> bool:
+        return self.rate > 0
+
+    def allow(self, key: str, now: float | None = None) -> bool:
+        """Take a token from `key`'s bucket; False (and counted) when it is empty."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            b = self._buckets.get(key)
+            if b is None:
+                if len(self._buckets) >= self.max_keys:
+                    key = OVERFLOW
+                    b = self._buckets.get(key)
+                if b is None:
+                    b = self._buckets[key] = [self.burst, now]
+            tokens = min(self.burst, b[0] + (now - b[1]) * self.rate)
+            b[1] = now
+            if tokens >= 1.0:
+                b[0] = tokens - 1.0
+                return True
+            b[0] = tokens
+            self.dropped[key] = self.dropped.get(key, 0) + 1
+            return False
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.dropped)
