@@ -58,7 +58,8 @@ def test_another_ca_does_not_verify(material, tmp_path):
 def test_private_keys_are_0600_and_the_directory_0700(material):
     d, table = material
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
-    for path in [d / security.CA_KEY, *(d / f"{n.common_name}.key" for n in table)]:
+    for path in [security.ca_dir_of(d) / security.CA_KEY,
+                 *(d / f"{n.common_name}.key" for n in table)]:
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
 
 

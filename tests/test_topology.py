@@ -129,7 +129,9 @@ def test_policy_is_default_deny_with_a_subject_per_certificate(policy, table):
     cns = [s["cert_common_names"] for s in policy["subjects"]]
     assert all(len(c) == 1 for c in cns)
     # client mode: the router enforces, it is no subject of its own policy
-    assert {c[0] for c in cns} == {x.common_name for x in table if not x.relays}
+    # (and the read-only observer's, which no table lists: ops, issue 15.7)
+    assert {c[0] for c in cns} == {x.common_name for x in table if not x.relays} | {
+        "observer-0"}
     assert all(r["permission"] == "allow" for r in policy["rules"])
     ids = [r["id"] for r in policy["rules"]]
     assert len(ids) == len(set(ids))

@@ -29,6 +29,10 @@ def main(argv: list[str] | None = None) -> int:
             from . import launch
 
             return int(launch.main(argv[1:]) or 0)
+        if argv and argv[0] == "cert":
+            from . import security
+
+            return security.cert_main(argv[1:])
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
@@ -133,6 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--no-viewer", action="store_true", help="only print the summary")
     sh.set_defaults(func=cmd_show)
 
+    # secure runs' certificates (security.py, the ops branch; parsed there: cryptography
+    # is imported only for it)
+    sub.add_parser("cert", help="issue a certificate for a secure run: `toatrack cert "
+                                "observer RUN_DIR` (read-only: estimates, commands, health)",
+                   add_help=False)
     for name in ("launch", *SERVICES):
         sub.add_parser(name, help=f"distributed system: {name} (see `toatrack {name} -h`)",
                        add_help=False)

@@ -150,7 +150,8 @@ class Runner:
                  log_level: str = "INFO", grace_s: float = 5.0, own_router: bool = True,
                  secure: bool = False, secure_mode: str = transport.SECURE_CLIENT,
                  anchors_per_process: int = 1, start_mode: str = "parallel",
-                 supervise: bool = True, check_port: bool = False):
+                 supervise: bool = True, check_port: bool = False,
+                 secure_options: dict | None = None):
         self.t_created = time.time()
         self.scenario_arg = scenario
         self.overrides = list(overrides or [])
@@ -205,7 +206,8 @@ class Runner:
             t0 = time.perf_counter()
             self.secure_dir = security.write_run(
                 self.run_dir / "secure", self.table, self.run_id,
-                router_listen=[self.router], peers=secure_mode == transport.SECURE_PEER)
+                router_listen=[self.router], peers=secure_mode == transport.SECURE_PEER,
+                **(secure_options or {}))  # lifetime, CA key, observers (security.key_options)
             self.secure_s = time.perf_counter() - t0
         self.children = {p.name: Child(p.node, topology.service_argv(
             p.node, scenario=scenario, run_id=self.run_id, speed=repr(self.speed),
@@ -1083,6 +1085,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="secure runs: every service a client of the router, which enforces "
                         "the policy (default), or peers that mesh, each enforcing it (they "
                         "survive a router loss; slower start, more CPU)")
+    security.add_key_args(p, "--cert-days")  # --cert-days, --ca-key, --observer (ops)
     return p
 
 
@@ -1145,7 +1148,8 @@ def main(argv: list[str] | None = None) -> int:
                         recorder_args=recorder_view_args(args.view, args.connect),
                         log=console.service_line, log_level=args.log_level,
                         grace_s=args.grace, secure=args.secure, secure_mode=args.secure_mode,
-                        anchors_per_process=args.anchors_per_process, check_port=True)
+                        anchors_per_process=args.anchors_per_process, check_port=True,
+                        secure_options=security.key_options(args))
     except ScenarioError as exc:
         console.error(f"toatrack launch: bad scenario: {exc}")
         return EXIT_USAGE

@@ -43,6 +43,7 @@ ALWAYS, ON_FAILURE, NEVER = "always", "on-failure", "never"
 RESTART_POLICIES = (ALWAYS, ON_FAILURE, NEVER)
 
 # every message type Zenoh's access control filters (zenoh 1.x names)
+OBSERVER = "observer"  # the read-only role (ROLES, access_policy)
 ACL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable",
                 "reply", "liveliness_token", "declare_liveliness_subscriber",
                 "liveliness_query")
@@ -90,6 +91,13 @@ ROLES: dict[str, Role] = {
     # `toatrack launch` itself: watches estimates (progress, exit rule), the truth (the live
     # position error and range), and liveliness (a service lost mid-run)
     "launch": Role(subscribes=("estimate/**", "truth/**"), liveliness_queries=("health/**",),
+                   liveliness_subscribes=("health/**",), process=False),
+    # a user's own read-only subscriber (a dashboard, a bridge): estimates, commands and
+    # health, nothing published. Its certificates (`toatrack cert observer`) all carry the CN
+    # observer-0, the subject every policy names: one issued after the router started is
+    # covered (Zenoh's policy cannot change at run time). Not in `nodes()`: no process, and
+    # no certificate unless one is asked for.
+    OBSERVER: Role(subscribes=("estimate/**", "cmd/**"), liveliness_queries=("health/**",),
                    liveliness_subscribes=("health/**",), process=False),
 }
 
@@ -302,7 +310,13 @@ def stop_groups(table: list[Node]) -> list[list[Node]]:
     return [g for g in [producers, *[[s] for s in sinks], routers] if g]
 
 
-def access_policy(table: list[Node], run: str, *, peers: bool = False) -> dict:
+def observer_node() -> Node:
+    """The observer's node (CN observer-0): in every policy, in no table."""
+    return _node(OBSERVER, 0)
+
+
+def access_policy(table: list[Node], run: str, *, peers: bool = False,
+                  observer: bool = True) -> dict:
     """The Zenoh `access_control` section for a run (zenoh 1.x schema).
 
     Default deny. Every node is a subject by its certificate's common name. Ingress (what
@@ -312,16 +326,20 @@ def access_policy(table: list[Node], run: str, *, peers: bool = False) -> dict:
     the run prefix for every known subject: it only ever receives what its own (checked)
     subscriptions, queries and queryables ask for. With `peers` (every service a peer
     enforcing this same policy), the router is a subject too and may forward anything
-    under the prefix, since what it forwards passed its own ingress check first."""
+    under the prefix, since what it forwards passed its own ingress check first. With
+    `observer`, the read-only observer subject (ROLES["observer"]) is in it too."""
     pre = f"toatrack/{run}"
 
     def keys(ks):
         return [f"{pre}/{k}" for k in ks]
 
     rules = [{"id": "egress", "permission": "allow", "flows": ["egress"],
-              "messages": list(ACL_MESSAGES), "key_exprs": [f"{pre}/**"]}]
+              "messages": list(ACL_MESSAGES),
+              "key_exprs": [f"{pre}/**"]}]
     subjects, policies = [], []
     members = [n for n in table if peers or not n.relays]
+    if observer and not any(n.service == OBSERVER for n in members):
+        members.append(observer_node())  # so that an observer issued later is covered
     for n in members:
         subjects.append({"id": n.common_name, "cert_common_names": [n.common_name]})
         grants = [("put", keys(n.publishes)),
