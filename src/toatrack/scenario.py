@@ -217,6 +217,49 @@ class PcrbSpec(_Section, frozen=True, kw_only=True):
              "baseline's (tuned) value")] = "kalman"
 
 
+# ------------------------------------------------------------------------------ many targets
+# (issue 18: the multi-target layer, toatrack.multi; one `[target]` stays the default)
+
+
+class TargetEntry(_Section, frozen=True, kw_only=True):
+    """One target of `[[targets]]`: its path, when it emits, whether its TOAs carry its id."""
+
+    path: Annotated[TargetSpec, _doc("its trajectory ([targets.path], as [target])")]
+    period: Annotated[Annotated[float, msgspec.Meta(gt=0)] | None, _doc(
+        "seconds between its emissions, a whole multiple of epoch_interval (default: "
+        "every epoch)")] = None
+    tagged: Annotated[bool, _doc(
+        "its TOAs carry its id (an RTLS tag); false: an anonymous emitter, the paper's "
+        "setting, whose TOAs the tracker must associate")] = True
+    first_epoch: Annotated[int, _doc("epoch of its first emission", ge=0)] = 0
+    last_epoch: Annotated[Annotated[int, msgspec.Meta(ge=0)] | None, _doc(
+        "epoch of its last emission (default: the run's last)")] = None
+
+
+class DetectionSpec(_Section, frozen=True, kw_only=True):
+    """Missed detections and false TOAs per receiver (the multi-target measurement layer)."""
+
+    probability: Annotated[float, _doc(
+        "probability that a receiver hears a target's emission", gt=0, le=1)] = 1.0
+    false_toas: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], _doc(
+        "[min, max] false TOAs per receiver per epoch (uniform integer)", min_length=2,
+        max_length=2)] = msgspec.field(default_factory=lambda: [0, 0])
+    window: Annotated[Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)] | None,
+                      _doc("[lo, hi] (s, from the epoch's nominal time) where false TOAs fall "
+                           "uniformly (default: +-3 emission-time stds, plus the anchors' "
+                           "bounding-box diagonal / c)")] = None
+
+
+class MultiSpec(_Section, frozen=True, kw_only=True):
+    """`[multi]`: the multi-target layer (measurement, scoring, tracker bank)."""
+
+    detection: DetectionSpec = msgspec.field(default_factory=DetectionSpec)
+    gospa_cutoff: Annotated[float, _doc("GOSPA cut-off distance c (m); p = 2, alpha = 2",
+                                        gt=0)] = 5.0
+    tracker: Annotated[dict[str, Any], _doc(
+        "the tracker bank's settings (toatrack.multi.settings.BankSettings)")] = {}
+
+
 class ScenarioFile(_Section, frozen=True, kw_only=True):
     """The whole file (its JSON Schema is docs/schemas/scenario.json)."""
 
@@ -228,7 +271,11 @@ class ScenarioFile(_Section, frozen=True, kw_only=True):
     epoch_interval: Annotated[float, _doc("dT between emissions (s)", gt=0)] = 1.0
     epochs: Annotated[int, _doc("epochs per run", ge=1, le=1_000_000)]
     anchors: AnchorsSpec
-    target: TargetSpec
+    target: Annotated[TargetSpec | None, _doc(
+        "the target's path (one target); or [[targets]]")] = None
+    targets: Annotated[list[TargetEntry], _doc(
+        "several targets ([[targets]], instead of [target])")] = []
+    multi: MultiSpec = msgspec.field(default_factory=MultiSpec)
     mobiles: Annotated[list[MobileSpec], _doc("mobile sensors ([[mobiles]])")] = []
     noise: NoiseSpec
     estimator: Annotated[dict[str, Any], _doc(
@@ -281,7 +328,19 @@ class Scenario:
 
     @property
     def target(self) -> TargetSpec:
-        return self.file.target
+        """The path of the (first) target."""
+        return self.file.target if self.file.target is not None else self.file.targets[0].path
+
+    @property
+    def targets(self) -> tuple[TargetEntry, ...]:
+        """Every target ([[targets]], or the one [target], tagged, every epoch)."""
+        if self.file.targets:
+            return tuple(self.file.targets)
+        return (TargetEntry(path=self.target),)
+
+    @property
+    def multi(self) -> MultiSpec:
+        return self.file.multi
 
     @property
     def noise(self) -> NoiseSpec:
@@ -548,17 +607,8 @@ def _check_geometry(f: ScenarioFile, source: str) -> None:
     if active < dim + 1:
         raise ScenarioError("anchors.disabled", f"leaves {active} anchors, need >= {dim + 1}",
                             source)
-    t = f.target
-    if isinstance(t, Waypoints):
-        for i, p in enumerate(t.waypoints):
-            _vec(p, dim, f"target.waypoints[{i}]", source)
-    else:
-        _vec(t.start, dim, "target.start", source)
-    if isinstance(t, Semicircle):
-        _vec(t.center, dim, "target.center", source)
-        if np.linalg.norm((t.start - t.center)[:2]) <= 0:
-            raise ScenarioError("target.center", "must differ from start in x or y (the "
-                                "radius in the horizontal plane would be zero)", source)
+    for name, t in _target_paths(f, source):
+        _check_path(t, dim, name, source)
     for k, m in enumerate(f.mobiles):
         _vec(m.start, dim, f"mobiles[{k}].start", source)
     if f.navigation.law == "intercept" and f.navigation.mode != "capture":
@@ -576,6 +626,43 @@ def _check_geometry(f: ScenarioFile, source: str) -> None:
             if getattr(n, key) is not None:
                 raise ScenarioError(f"noise.{key}", f"only with model = \"paper\" (this "
                                     f"scenario's model is {n.model!r})", source)
+
+
+def _check_path(t: TargetSpec, dim: int, name: str, source: str) -> None:
+    if isinstance(t, Waypoints):
+        for i, p in enumerate(t.waypoints):
+            _vec(p, dim, f"{name}.waypoints[{i}]", source)
+    else:
+        _vec(t.start, dim, f"{name}.start", source)
+    if isinstance(t, Semicircle):
+        _vec(t.center, dim, f"{name}.center", source)
+        if np.linalg.norm((t.start - t.center)[:2]) <= 0:
+            raise ScenarioError(f"{name}.center", "must differ from start in x or y (the "
+                                "radius in the horizontal plane would be zero)", source)
+
+
+def _target_paths(f: ScenarioFile, source: str) -> list[tuple[str, TargetSpec]]:
+    """[target] or [[targets]] (exactly one of them), each entry's timing checked."""
+    w = f.multi.detection.window
+    if w is not None and not w[0] < w[1]:
+        raise ScenarioError("multi.detection.window", "must be [lo, hi] with lo < hi", source)
+    fa = f.multi.detection.false_toas
+    if fa[0] > fa[1]:
+        raise ScenarioError("multi.detection.false_toas", "must be [min, max], min <= max",
+                            source)
+    if (f.target is None) == (not f.targets):
+        raise ScenarioError("target", "give either [target] or [[targets]]" if f.target is
+                            None else "[target] and [[targets]] both given: keep one", source)
+    if f.target is not None:
+        return [("target", f.target)]
+    for k, e in enumerate(f.targets):
+        if e.period is not None and abs(e.period / f.epoch_interval
+                                        - round(e.period / f.epoch_interval)) > 1e-9:
+            raise ScenarioError(f"targets[{k}].period", "must be a whole multiple of "
+                                f"epoch_interval ({f.epoch_interval})", source)
+        if e.last_epoch is not None and e.last_epoch < e.first_epoch:
+            raise ScenarioError(f"targets[{k}].last_epoch", "is before first_epoch", source)
+    return [(f"targets[{k}].path", e.path) for k, e in enumerate(f.targets)]
 
 
 def _estimator_section(f: ScenarioFile, source: str) -> Any:
