@@ -113,11 +113,15 @@ def run_scene(task: dict) -> dict:
         est = for_scenario(sc, name)
         rows, traces = [], []
         for r in range(task["runs"]):
-            row, tr = _timed_run(sc, name, sc.seed + r, est)
+            try:
+                row, tr = _timed_run(sc, name, sc.seed + r, est)
+                traces.append(tr)
+            except Exception as exc:  # a crash is a result: recorded, counted as diverged
+                row = {"seed": sc.seed + r, "target_rmse_m": None,
+                       "error": f"{type(exc).__name__}: {exc}"}
             rows.append(row)
-            traces.append(tr)
         own = bound
-        if get(name).uses_phi and sc.mobiles and bound is not None:
+        if get(name).uses_phi and sc.mobiles and bound is not None and traces:
             own = pcrb_curve(sc, traces)
         out["pcrb_by_estimator"][name] = _rms(own)
         out["runs"][name] = rows
@@ -139,7 +143,8 @@ def mark_divergences(scene: dict) -> None:
     """`diverged` on every run: RMSE > 3x the median run of its estimator in this scene, or
     > 5x the scene's anchors-only PCRB."""
     for rows in scene["runs"].values():
-        med = float(np.median([r["target_rmse_m"] for r in rows]))
+        ok = [r["target_rmse_m"] for r in rows if r["target_rmse_m"] is not None]
+        med = float(np.median(ok)) if ok else math.inf
         for r in rows:
             e = r["target_rmse_m"]
             r["diverged"] = bool(e is None or not math.isfinite(e) or e > DIVERGE_MEDIAN * med
@@ -151,12 +156,15 @@ def mark_divergences(scene: dict) -> None:
 
 
 def _scene_rmse(rows: list[dict], upto: int | None = None) -> float:
-    rs = [r["target_rmse_m"] for r in rows[:upto]]
-    return float(np.sqrt(np.mean(np.square(rs))))
+    """RMS of the runs' RMSEs (equal epochs: the scene's RMSE); a crashed run is left out
+    here (and counted as diverged)."""
+    rs = [r["target_rmse_m"] for r in rows[:upto] if r["target_rmse_m"] is not None]
+    return float(np.sqrt(np.mean(np.square(rs)))) if rs else math.nan
 
 
 def _db(a: float, b: float | None) -> float | None:
-    return None if not b or not a or not math.isfinite(a) else 20.0 * math.log10(a / b)
+    ok = a and b and math.isfinite(a) and math.isfinite(b)
+    return 20.0 * math.log10(a / b) if ok else None
 
 
 def _nanmean(x) -> float | None:
@@ -170,8 +178,8 @@ def scene_summary(scene: dict, name: str) -> dict:
     rows = scene["runs"][name]
     rmse = _scene_rmse(rows)
     out = {"rmse_m": rmse, "db_to_pcrb": _db(rmse, scene["pcrb_by_estimator"].get(name)),
-           "nees_mean": _nanmean(r["target_nees_mean"] for r in rows),
-           "within_2sigma": _nanmean(r["target_nees_within_2sigma"] for r in rows),
+           "nees_mean": _nanmean(r.get("target_nees_mean") for r in rows),
+           "within_2sigma": _nanmean(r.get("target_nees_within_2sigma") for r in rows),
            "diverged": sum(r["diverged"] for r in rows), "runs": len(rows)}
     for ref in ("kalman", "pf"):
         other = scene["runs"].get(ref)
@@ -199,8 +207,8 @@ def family_summary(scenes: list[dict], name: str) -> dict | None:
     cover = [p["within_2sigma"] for p in per if p["within_2sigma"] is not None]
     expect = [two_sigma_expected(d) for p, d in zip(per, dims, strict=True)
               if p["within_2sigma"] is not None]
-    caps = [r["capture_epoch"] for s in have for r in s["runs"][name]
-            if s["mode"] == "capture"]
+    caps = [r.get("capture_epoch") for s in have for r in s["runs"][name]
+            if s["mode"] == "capture" and "error" not in r]
     caught = [c for c in caps if c is not None]
     return {
         "scenes": len(have), "runs": len(rows),
@@ -219,7 +227,8 @@ def family_summary(scenes: list[dict], name: str) -> dict | None:
         "diverged_scenes": int(sum(p["diverged"] > 0 for p in per)),
         "capture_epoch_median": _pct(caught, 50),
         "capture_rate": len(caught) / len(caps) if caps else None,
-        "cpu_ms_p50": _pct([r["cpu_ms_p50"] for r in rows], 50),
+        "cpu_ms_p50": _pct([r.get("cpu_ms_p50") for r in rows], 50),
+        "crashed_runs": int(sum("error" in r for r in rows)),
     }
 
 
@@ -262,7 +271,8 @@ def table_rows(family: str, summaries: dict) -> list[str]:
             f"{_f(m['db_to_pf_median'], '{:+.1f}')} / {_f(m['db_to_pf_worst'], '{:+.1f}')} | "
             f"{_f(m['nees_over_dim_median'], '{:.2f}')} | {_f(m['nees_in_band_share'], pct)} | "
             f"{_f(m['within_2sigma_mean'], pct)} ({_f(m['within_2sigma_expected'], pct)}) | "
-            f"{m['diverged_runs']}/{m['runs']} ({m['diverged_scenes']}) | "
+            f"{m['diverged_runs']}/{m['runs']} ({m['diverged_scenes']})"
+            f"{f', {c} crashed' if (c := m['crashed_runs']) else ''} | "
             f"{_f(m['capture_epoch_median'], '{:.0f}')} ({_f(m['capture_rate'], pct)}) | "
             f"{_f(m['cpu_ms_p50'], '{:.1f}')} |")
     return rows

@@ -54,7 +54,9 @@ def test_divergence_rule(gen):
     def rows(*rmse):
         return [{"target_rmse_m": e} for e in rmse]
 
-    scene = {"pcrb_m": 0.1, "runs": {"map": rows(0.2, 0.25, 0.8), "pf": rows(0.3, 0.6, 0.3)}}
+    scene = {"pcrb_m": 0.1, "runs": {"map": rows(0.2, 0.25, 0.8), "pf": rows(0.3, 0.6, 0.3),
+                                     "kalman": rows(0.3, None, 0.3)}}
     gen.mark_divergences(scene)
+    assert [r["diverged"] for r in scene["runs"]["kalman"]] == [False, True, False]  # crashed
     assert [r["diverged"] for r in scene["runs"]["map"]] == [False, False, True]  # > 3 x 0.25
     assert [r["diverged"] for r in scene["runs"]["pf"]] == [False, True, False]  # > 5 x 0.1
