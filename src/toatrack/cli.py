@@ -119,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     le = sub.add_parser("estimators", help="list the registered estimators")
     le.set_defaults(func=cmd_estimators)
 
+    from .flight_cli import add_parser as add_track  # recorded flights (issue 16)
+
+    add_track(sub)
+
     # the catalogue of past runs (catalog.py): reads what `toatrack launch` writes
     lr = sub.add_parser("runs", help="list past runs: id, date, scenario, estimator, epochs, "
                                      "target RMSE, capture epoch, status")
