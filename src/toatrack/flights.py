@@ -263,11 +263,22 @@ def load_flight(path: str | Path, anchors: str | Path | np.ndarray, name: str | 
     p = Path(path)
     try:
         with p.open("rb") as fh:
-            first = fh.read(1)
+            head = fh.read(256)
     except OSError as exc:
         raise FlightError(f"{p}: cannot read: {exc.strerror or exc}") from None
     if mode is not None and mode not in MODES:
         raise FlightError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    if p.suffix.lower() == ".csv" or first[:1].isalpha():
+    if p.suffix.lower() == ".csv" or _looks_like_csv(head):
         return from_csv(p, an, name, mode)
     return from_eventlog(p, an, name, mode)
+
+
+def _looks_like_csv(head: bytes) -> bool:
+    """Text whose first line has a comma (an event log starts with the byte 0xBC)."""
+    if head[:1] == bytes([0xBC]):
+        return False
+    try:
+        first = head.decode("ascii").splitlines()[0] if head else ""
+    except UnicodeDecodeError:
+        return False
+    return "," in first
