@@ -36,6 +36,7 @@ import numpy as np
 
 from ..flights import Pairs
 
+BATCH_S = 0.05  # s: pairs per joint update (0.02 gave the same RMSE on 0425 to 0.5 mm)
 REASONS = ("glitch", "outlier", "self-pair", "unknown-anchor", "non-finite", "out-of-order")
 
 
@@ -317,7 +318,7 @@ def batches(t: np.ndarray, start: float, width: float) -> np.ndarray:
 
 
 def run_flight(tracker: PairTracker, pairs: Pairs, start: float,
-               window: float | None = None, batch: float = 0.02) -> Output:
+               window: float | None = None, batch: float = BATCH_S) -> Output:
     """Track `pairs` from time `start`: a prior-free fix of the pairs in [start, start +
     window) (window: the tracker's acquire_window; moved on by a window until a fix
     exists), then every later pair in order, in batches of `batch` seconds (0: one by one).

@@ -1,0 +1,76 @@
+"""The replayed flight's message kind and the fusion core: replay == offline track."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+from eventlog_writer import synthetic_flight
+
+from toatrack import messages
+from toatrack.estimators.pair_trackers import make_tracker
+from toatrack.estimators.tdoa_pairs import run_flight
+from toatrack.flights import from_eventlog
+from toatrack.pair_fusion import PairFusionCore, replay_messages
+from toatrack.pair_messages import ENCODING, TdoaPair, decode, encode, key, schema
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _pair(**kw) -> TdoaPair:
+    base = dict(run="r1", seq=3, t=1.5, a=0, b=1, a_position=[0.0, 0.0, 0.2],
+                b_position=[4.0, 0.0, 3.0], d=-0.25, sent=1.0)
+    base.update(kw)
+    return TdoaPair(**base)
+
+
+def test_round_trip_and_refusals():
+    m = _pair()
+    assert decode(encode(m), run="r1") == m
+    assert key("r1") == "toatrack/r1/tdoa/target/0" and ENCODING.endswith("toatrack.tdoa.v1")
+    cases = {"wrong-run": (encode(m), "other"),
+             "bad-value": (encode(_pair(b=0)), "r1"),
+             "missing-field": (encode(_pair(sent=0.0)), "r1"),
+             "not-msgpack": (b"\xc1\x00", "r1"),
+             "unknown-version": (msgspec.msgpack.encode({**msgspec.to_builtins(m), "v": 7}),
+                                 "r1"),
+             "not-finite": (msgspec.msgpack.encode({**msgspec.to_builtins(m),
+                                                    "d": float("nan")}), "r1")}
+    for reason, (payload, run) in cases.items():
+        with pytest.raises(messages.InvalidMessage) as exc:
+            decode(payload, run=run)
+        assert exc.value.reason == reason, reason
+
+
+def test_committed_schema_is_current():
+    text = (ROOT / "docs" / "schemas" / "tdoa.schema.json").read_text()
+    assert json.loads(text) == schema()
+
+
+def test_replay_equals_offline_track(tmp_path):
+    data, an, truth = synthetic_flight(seed=4, duration=9.0, rate=150.0, noise=0.05,
+                                       glitch_every=50)
+    p = tmp_path / "f.log"
+    p.write_bytes(data)
+    f = from_eventlog(p, an)
+    start = 2.3
+    sent = list(replay_messages(f, "r1", start, speed=10.0))
+    assert all(a[0] <= b[0] for a, b in zip(sent, sent[1:], strict=False))
+    assert {k for _, k, _ in sent} == {"tdoa", "truth"}
+    core = PairFusionCore()
+    for _, kind, msg in sent:
+        if kind == "tdoa":
+            core.take(decode(encode(msg), run="r1"))  # through the wire format
+    core.flush()
+    first = float(f.pairs.t[np.searchsorted(f.pairs.t, start)])
+    off = run_flight(make_tracker("map", f.anchors), f.pairs, first)
+    assert len(core.rows) == len(off.t)
+    np.testing.assert_allclose([r.position for r in core.rows], off.position, atol=1e-9)
+    np.testing.assert_allclose([r.covariance for r in core.rows], off.covariance, atol=1e-12)
+    # a duplicate or an old pair is counted, not tracked
+    assert core.take(decode(encode(sent[-1][2] if sent[-1][1] == "tdoa" else sent[-2][2]))) \
+        == []
+    assert core.counts == {"out-of-order": 1}
