@@ -65,8 +65,7 @@ def test_replay_equals_offline_track(tmp_path):
         if kind == "tdoa":
             core.take(decode(encode(msg), run="r1"))  # through the wire format
     core.flush()
-    first = float(f.pairs.t[np.searchsorted(f.pairs.t, start)])
-    off = run_flight(make_tracker("map", f.anchors), f.pairs, first)
+    off = run_flight(make_tracker("map", f.anchors), f.pairs, start)
     assert len(core.rows) == len(off.t)
     np.testing.assert_allclose([r.position for r in core.rows], off.position, atol=1e-9)
     np.testing.assert_allclose([r.covariance for r in core.rows], off.covariance, atol=1e-12)

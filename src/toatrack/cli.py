@@ -29,6 +29,10 @@ def main(argv: list[str] | None = None) -> int:
             from . import launch
 
             return int(launch.main(argv[1:]) or 0)
+        if argv and argv[0] == "replay":  # a recorded flight over Zenoh (issue 16)
+            from .services.replay.__main__ import main as replay
+
+            return int(replay(argv[1:]) or 0)
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
@@ -137,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--no-viewer", action="store_true", help="only print the summary")
     sh.set_defaults(func=cmd_show)
 
-    for name in ("launch", *SERVICES):
+    for name in ("launch", "replay", *SERVICES):
         sub.add_parser(name, help=f"distributed system: {name} (see `toatrack {name} -h`)",
                        add_help=False)
     return p

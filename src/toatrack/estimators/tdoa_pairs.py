@@ -322,10 +322,13 @@ def run_flight(tracker: PairTracker, pairs: Pairs, start: float,
     """Track `pairs` from time `start`: a prior-free fix of the pairs in [start, start +
     window) (window: the tracker's acquire_window; moved on by a window until a fix
     exists), then every later pair in order, in batches of `batch` seconds (0: one by one).
-    One output row per batch."""
+    The window opens at the first pair at or after `start`. One output row per batch."""
     c0, w0 = time.process_time(), time.perf_counter()
     tracker.reset()
     w = tracker.acquire_window if window is None else float(window)
+    i_start = int(np.searchsorted(pairs.t, start))
+    if i_start < len(pairs):  # the window opens at the first pair (as a replay's does)
+        start = float(pairs.t[i_start])
     t_acq = start
     end = float(pairs.t[-1]) if len(pairs) else start
     while True:
