@@ -37,6 +37,10 @@ def main(argv: list[str] | None = None) -> int:
             from . import security
 
             return security.cert_main(argv[1:])
+        if argv and argv[0] == "replay":  # a recorded flight over Zenoh (issue 16)
+            from .services.replay.__main__ import main as replay
+
+            return int(replay(argv[1:]) or 0)
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
@@ -127,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     le = sub.add_parser("estimators", help="list the registered estimators")
     le.set_defaults(func=cmd_estimators)
 
+    from .flight_cli import add_parser as add_track  # recorded flights (issue 16)
+
+    add_track(sub)
+
     # the catalogue of past runs (catalog.py): reads what `toatrack launch` writes
     lr = sub.add_parser("runs", help="list past runs: id, date, scenario, estimator, epochs, "
                                      "target RMSE, capture epoch, status")
@@ -148,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("cert", help="issue a certificate for a secure run: `toatrack cert "
                                 "observer RUN_DIR` (read-only: estimates, commands, health)",
                    add_help=False)
-    for name in ("launch", *SERVICES):
+    for name in ("launch", "replay", *SERVICES):
         sub.add_parser(name, help=f"distributed system: {name} (see `toatrack {name} -h`)",
                        add_help=False)
     return p
