@@ -33,7 +33,11 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_SECURE_ROUTER = "tls/127.0.0.1:7447"
 DEFAULT_SECURE_LISTEN = "tls/127.0.0.1:0"
-DEFAULT_LEASE_MS = 3000
+# Zenoh's own default: a link whose peer sent nothing for this long is closed. 3 s made a
+# service frozen for 3 s (SIGSTOP) lose every link: on SIGCONT it saw every peer's token
+# go (a fusion marked all 15 anchors lost). Hangs are the runner's to see (it asks every
+# service's health, launch/liveness.py); a killed process's links close at once anyway.
+DEFAULT_LEASE_MS = 10000
 # what the run's data travels with: a sender waits rather than drops when a link is busy,
 # so what fusion, the navigator and the recorder count is what was sent (Zenoh's default
 # for put is DROP; loopback links are never congested for long)
