@@ -42,6 +42,14 @@ PROJECT_IMAGE = "toatrack:latest"
 ALWAYS, ON_FAILURE, NEVER = "always", "on-failure", "never"
 RESTART_POLICIES = (ALWAYS, ON_FAILURE, NEVER)
 
+# liveness deadline: the longest time between two answers of a service in normal runs was
+# 0.3-0.6 s at load 18-33 on two cores (launch.json "liveness")
+ANSWER_S = 1.5
+# a service silent this long is killed and restarted: a fusion frozen 3 s is silent 4.5 s
+# while it catches up (killed at 6 s it lost the run); the links' lease is as long
+# (transport.DEFAULT_LEASE_MS), so a service silent longer is lost to its peers anyway
+HANG_S = 10.0
+
 # every message type Zenoh's access control filters (zenoh 1.x names)
 ACL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable",
                 "reply", "liveliness_token", "declare_liveliness_subscriber",
@@ -65,15 +73,24 @@ class Role:
     process: bool = True  # False: a participant that is not a service (the runner)
     clock: bool = False  # waits for every other node before going ready (the target)
     relays: bool = False  # routes others' traffic (the router)
+    # liveness (launch.Runner): a service that has not answered its health query for
+    # `answer_s` is reported (frozen or hung); after `hang_s` it is killed and restarted per
+    # its restart policy (None: never killed, only reported). Waiting first, because a
+    # restart costs ~1-2 s of downtime and its own catch-up: a merely slow service that
+    # comes back is better waited for, one that does not is restarted.
+    answer_s: float = ANSWER_S
+    hang_s: float | None = HANG_S
 
 
 ROLES: dict[str, Role] = {
     "router": Role(queries=(), relays=True),
     # the recorder also keeps the run's recent state for services restarted mid-run
     # (services/state.py): it answers gets on the keys of what it keeps
+    # a restarted recorder starts a new segment and loses what came meanwhile: waited
+    # for longer (its own stall detection names the epochs at risk)
     "recorder": Role(subscribes=("**",), liveliness_subscribes=("health/**",),
                      serves=("toa/**", "estimate/**", "cmd/**", "truth/mobile/*"),
-                     after=("router",)),
+                     after=("router",), hang_s=20.0),
     "fusion": Role(publishes=("estimate/**",), subscribes=("toa/**", "cmd/**"),
                    queries=("health/**", "estimate/**", "cmd/**", "toa/**"),
                    liveliness_subscribes=("health/anchor/**",), after=("recorder",)),
@@ -86,7 +103,7 @@ ROLES: dict[str, Role] = {
                    queries=("health/**", "truth/mobile/{id}"), after=("navigator",)),
     # the world's clock: restarting it would emit the run's epochs a second time
     "target": Role(publishes=("truth/target/**",), after=("anchor", "mobile"), restart=NEVER,
-                   clock=True),
+                   clock=True, hang_s=None),
     # `toatrack launch` itself: watches estimates (progress, exit rule), the truth (the live
     # position error and range), and liveliness (a service lost mid-run)
     "launch": Role(subscribes=("estimate/**", "truth/**"), liveliness_queries=("health/**",),
@@ -114,6 +131,8 @@ class Node:
     process: bool = True
     clock: bool = False
     relays: bool = False
+    answer_s: float = ANSWER_S
+    hang_s: float | None = HANG_S
 
     @property
     def health(self) -> str:
@@ -146,8 +165,8 @@ def _node(service: str, ident: int | str, args=()) -> Node:
                 subscribes=fill(r.subscribes), queries=fill(r.queries),
                 liveliness_subscribes=fill(r.liveliness_subscribes),
                 liveliness_queries=fill(r.liveliness_queries), serves=fill(r.serves),
-                after=r.after,
-                restart=r.restart, process=r.process, clock=r.clock, relays=r.relays)
+                after=r.after, restart=r.restart, process=r.process, clock=r.clock,
+                relays=r.relays, answer_s=r.answer_s, hang_s=r.hang_s)
 
 
 def _stages() -> dict[str, int]:
