@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import faulthandler
 import json
 import logging
-import math
 import os
 import signal
 import sys
@@ -47,6 +47,8 @@ STOP_SETTLE_S = 0.05  # between that token and the health token's undeclaration
 SECURE_CLIENT, SECURE_PEER = "client", "peer"
 SECURE_MODES = (SECURE_CLIENT, SECURE_PEER)
 NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE  # for health queries (see query_health)
+STACKS_SIGNAL = signal.SIGUSR1  # a service prints its threads' stacks on it (the runner
+# sends it to a service that stops answering while its process runs)
 PARENT_PID_ENV = "TOATRACK_PARENT_PID"  # set by the runner: the pid a child must have as parent
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -128,7 +130,7 @@ def secure_identity(directory: Path | str | None, service: str, ident: str | int
 
 def config_values(mode: str = "peer", connect: Iterable[str] | None = None,
                   listen: Iterable[str] | None = None, config_file: Path | None = None,
-                  lease_ms: int | None = None, secure=None,
+                  lease_ms: int | None = None, secure: Any = None,
                   secure_mode: str = SECURE_CLIENT) -> dict:
     """What zenoh_config inserts, {key: value}: a flag given (not None) always wins; a key
     the config file sets is kept (absent here); every other key gets our default (peer or
@@ -146,54 +148,63 @@ def config_values(mode: str = "peer", connect: Iterable[str] | None = None,
     spells out a zenoh default (e.g. `connect: {endpoints: []}`) gets ours instead."""
     if secure_mode not in SECURE_MODES:
         raise ValueError(f"secure mode must be one of {SECURE_MODES}: {secure_mode!r}")
-    from_file: set[str] = set()
-    file_mode = None
-    if config_file is not None:
-        conf, base = zenoh.Config.from_file(str(config_file)), zenoh.Config()
-        keys = CONFIG_KEYS + (SECURE_KEYS if secure is not None else ())
-        from_file = {k for k in keys if conf.get_json(k) != base.get_json(k)}
-        if "mode" in from_file:
-            file_mode = json.loads(conf.get_json("mode"))
+    from_file, file_mode = _set_by_file(config_file, secure is not None)
     if secure is not None and mode == "peer" and secure_mode == SECURE_CLIENT:
         mode = "client"
     eff_mode = file_mode or mode
-    router_ep = DEFAULT_ROUTER if secure is None else DEFAULT_SECURE_ROUTER
-    listen_ep = DEFAULT_LISTEN if secure is None else DEFAULT_SECURE_LISTEN
+    out: dict = {} if "mode" in from_file else {"mode": mode}
+    out.update(_endpoints(eff_mode, connect, listen, from_file, secure is not None))
+    defaults: dict[str, Any] = {
+        "connect/retry": {"period_init_ms": 50, "period_max_ms": 1000,
+                          "period_increase_factor": 2},
+        "scouting/multicast/enabled": False, "scouting/gossip/enabled": True,
+        "transport/link/tx/lease": DEFAULT_LEASE_MS}
+    if eff_mode == "client":  # zenoh's client default (0) fails at once without a router
+        defaults["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS
+    out.update({k: v for k, v in defaults.items() if k not in from_file})
+    if lease_ms is not None:
+        out["transport/link/tx/lease"] = int(lease_ms)
+    if secure is not None:
+        out.update(_secure_values(secure, eff_mode, secure_mode, from_file))
+    return out
+
+
+def _set_by_file(config_file: Path | None, secure: bool) -> tuple[set[str], str | None]:
+    """The keys of ours a config file sets (differs from zenoh's default), and its mode."""
+    if config_file is None:
+        return set(), None
+    conf, base = zenoh.Config.from_file(str(config_file)), zenoh.Config()
+    keys = CONFIG_KEYS + (SECURE_KEYS if secure else ())
+    from_file = {k for k in keys if conf.get_json(k) != base.get_json(k)}
+    mode = json.loads(conf.get_json("mode")) if "mode" in from_file else None
+    return from_file, mode
+
+
+def _endpoints(mode: str, connect: Iterable[str] | None, listen: Iterable[str] | None,
+               from_file: set[str], secure: bool) -> dict:
+    router_ep = DEFAULT_SECURE_ROUTER if secure else DEFAULT_ROUTER
+    listen_ep = DEFAULT_SECURE_LISTEN if secure else DEFAULT_LISTEN
     out: dict = {}
-    if "mode" not in from_file:
-        out["mode"] = mode
     if connect is not None:
         out["connect/endpoints"] = list(connect)
     elif "connect/endpoints" not in from_file:
-        out["connect/endpoints"] = [] if eff_mode == "router" else [router_ep]
+        out["connect/endpoints"] = [] if mode == "router" else [router_ep]
     if listen is not None:
         out["listen/endpoints"] = list(listen)
-    elif "listen/endpoints" not in from_file and eff_mode != "client":
-        out["listen/endpoints"] = [router_ep if eff_mode == "router" else listen_ep]
-    if "connect/retry" not in from_file:
-        out["connect/retry"] = {"period_init_ms": 50, "period_max_ms": 1000,
-                                "period_increase_factor": 2}
-    if eff_mode == "client" and "connect/timeout_ms" not in from_file:
-        # zenoh's client default (0) fails at once when the router is not up yet
-        out["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS
-    if "scouting/multicast/enabled" not in from_file:
-        out["scouting/multicast/enabled"] = False
-    if "scouting/gossip/enabled" not in from_file:
-        out["scouting/gossip/enabled"] = True
-    if lease_ms is not None:
-        out["transport/link/tx/lease"] = int(lease_ms)
-    elif "transport/link/tx/lease" not in from_file:
-        out["transport/link/tx/lease"] = DEFAULT_LEASE_MS
-    if secure is not None:
-        enforce = eff_mode == "router" or (eff_mode == "peer" and secure_mode == SECURE_PEER)
-        secure.check(need_policy=enforce and "access_control" not in from_file)
-        for k, v in secure.tls().items():
-            if f"transport/link/tls/{k}" not in from_file:
-                out[f"transport/link/tls/{k}"] = v
-        if "transport/link/protocols" not in from_file:
-            out["transport/link/protocols"] = ["tls"]
-        if enforce and "access_control" not in from_file:
-            out["access_control"] = secure.load_policy()
+    elif "listen/endpoints" not in from_file and mode != "client":
+        out["listen/endpoints"] = [router_ep if mode == "router" else listen_ep]
+    return out
+
+
+def _secure_values(secure: Any, mode: str, secure_mode: str, from_file: set[str]) -> dict:
+    enforce = mode == "router" or (mode == "peer" and secure_mode == SECURE_PEER)
+    secure.check(need_policy=enforce and "access_control" not in from_file)
+    out = {f"transport/link/tls/{k}": v for k, v in secure.tls().items()
+           if f"transport/link/tls/{k}" not in from_file}
+    if "transport/link/protocols" not in from_file:
+        out["transport/link/protocols"] = ["tls"]
+    if enforce and "access_control" not in from_file:
+        out["access_control"] = secure.load_policy()
     return out
 
 
@@ -240,10 +251,13 @@ except OSError:  # not Linux/glibc
     _LIBC = None
 
 
-# A stopped service that is not gone by then exits hard. The recorder gets longer: closing
-# its recording may wait up to 10 s for the file sink (recording.RunRecording.close); the
+# A stopped service that is not gone by then exits hard: below the runner's default grace
+# (5 s, --grace) and compose's (10 s), so a service stops within its grace whatever its
+# clean path is stuck on (a mobile took 10 s across hosts). The recorder gets longer:
+# closing its recording may wait up to 10 s for the file sink (RunRecording.close); the
 # runner gives it RECORDER_EXIT_DEADLINE_S + 1 s before SIGKILL (launch.Runner.shutdown).
-EXIT_DEADLINE_S = 8.0
+EXIT_DEADLINE_S = 4.0
+ALARM_AFTER_S = 0.5  # SIGALRM (no handler: the process ends) this long after the deadline
 RECORDER_EXIT_DEADLINE_S = 14.0
 
 
@@ -302,6 +316,48 @@ class ParentWatch(threading.Thread):
                 return
             if self.stop.wait(0.5):
                 return
+
+
+STALL_TICK_S = 0.2
+STALL_S = 1.0  # a tick this much later than due: the process did not run meanwhile
+
+
+class StallWatch(threading.Thread):
+    """Notices that this process did not run for a while (stopped by SIGSTOP, starved,
+    swapped): a tick that comes STALL_S late. A service reads it to tell its own stall
+    from its peers' faults: after one, what arrives in a burst is stale and the tokens
+    that went meanwhile may be its own links' doing (`Service.stalled_within`)."""
+
+    def __init__(self, stop: threading.Event, logger: logging.Logger) -> None:
+        super().__init__(daemon=True, name="stall-watch")
+        self.stop = stop
+        self.log = logger
+        self.last = time.monotonic()
+        self.stalls: list[dict] = []  # the last ones: {"ended": wall time, "seconds": gap}
+        self.count = 0
+        self.hooks: list[Callable[[float], None]] = []
+
+    def run(self) -> None:
+        while not self.stop.wait(STALL_TICK_S):
+            now = time.monotonic()
+            gap, self.last = now - self.last, now
+            if gap < STALL_S + STALL_TICK_S:
+                continue
+            self.count += 1
+            self.stalls = [*self.stalls[-4:], {"ended": time.time(), "seconds": round(gap, 3)}]
+            self.log.warning("this process did not run for %.1f s (stopped or starved)", gap)
+            for fn in list(self.hooks):
+                try:
+                    fn(gap)
+                except Exception:
+                    self.log.exception("stall hook failed")
+
+    def within(self, seconds: float) -> bool:
+        """A stall is going on (this thread has not run since), or one ended `seconds` ago
+        or less."""
+        if time.monotonic() - self.last >= STALL_S + STALL_TICK_S:
+            return True
+        return bool(self.stalls) and time.time() - self.stalls[-1]["ended"] <= seconds
 
 
 # --------------------------------------------------------------------------- clock
@@ -379,10 +435,15 @@ class Service:
             mode = args.mode
         self.session = zenoh.open(zenoh_config(
             mode, getattr(args, "connect", None), getattr(args, "listen", None),
-            getattr(args, "config", None), getattr(args, "lease_ms", 3000),
+            getattr(args, "config", None), getattr(args, "lease_ms", None),
             secure_identity(getattr(args, "secure", None), name, self.ident),
             getattr(args, "secure_mode", SECURE_CLIENT), getattr(args, "cfg", None)))
         self._exit_timer: threading.Timer | None = None
+        # SIGUSR1 prints every thread's stack to stderr (from the C handler: no GIL
+        # needed), so a service that stops answering can say where it is stuck
+        faulthandler.register(STACKS_SIGNAL, all_threads=True, chain=False)
+        self.stall_watch = StallWatch(self.stop, self.log)
+        self.stall_watch.start()
         self._install_signals()
         if parent is not None:  # started by the runner
             ParentWatch(self.stop, self._arm_exit_deadline, parent).start()
@@ -407,10 +468,11 @@ class Service:
         signal.signal(signal.SIGINT, handler)
 
     def _on_signal(self, signum: int) -> None:
+        # the deadline first: announcing talks to Zenoh, which may block on a dead link
+        self._arm_exit_deadline()
         self.log.info("signal %d: stopping", signum)
         self.stop.set()
         self.announce_stopping()
-        self._arm_exit_deadline()
         for fn in list(self.on_stop):
             try:
                 fn()
@@ -429,15 +491,25 @@ class Service:
                            self.exit_deadline_s)
             os._exit(1)
 
-        # and a backstop that needs no GIL (a thread blocked in native code holding it
-        # would stall the timer): SIGALRM's default action ends the process one second later
+        # and a backstop that needs no GIL (a thread blocked in native code holding it, or
+        # the interpreter's finalization, where daemon threads no longer run, would stall
+        # the timer): SIGALRM's default action ends the process half a second later
         try:
-            signal.alarm(int(math.ceil(self.exit_deadline_s)) + 1)
+            signal.setitimer(signal.ITIMER_REAL, self.exit_deadline_s + ALARM_AFTER_S)
         except (AttributeError, ValueError, OSError):
             pass
         self._exit_timer = threading.Timer(self.exit_deadline_s, force)
         self._exit_timer.daemon = True
         self._exit_timer.start()
+
+    @property
+    def on_stall(self) -> list[Callable[[float], None]]:
+        """Hooks called with the stall's length when this process resumes from one."""
+        return self.stall_watch.hooks
+
+    def stalled_within(self, seconds: float) -> bool:
+        """Whether this process is just back from a stall (StallWatch.within)."""
+        return self.stall_watch.within(seconds)
 
     def running(self, wait: float = 0.0) -> bool:
         if wait > 0:
@@ -499,7 +571,8 @@ class Service:
 
     def health(self) -> dict:
         d = {"service": self.name, "id": self.ident, "run": self.run, "pid": os.getpid(),
-             "uptime_s": time.time() - self.started, "messages": self.counters.snapshot()}
+             "uptime_s": time.time() - self.started, "messages": self.counters.snapshot(),
+             "stalls": self.stall_watch.count}
         d.update(self.status)
         if self.status_fn is not None:
             try:
