@@ -13,8 +13,16 @@ dead child per the node table's restart policy), and measures against the goal:
     python benchmarks/reliability.py router     # SIGKILL router: estimates continue
     python benchmarks/reliability.py flood      # 10,000 malformed messages on every key:
                                                 #   0 crashes, counts exact
-    python benchmarks/reliability.py startup    # launch -> first estimate, parallel start
-                                                #   against the former staged start
+    python benchmarks/reliability.py anchor-freeze   # SIGSTOP anchor-3 3 s: reported within
+                                                #   1 s of its deadline, <= 3 degraded
+                                                #   epochs after SIGCONT, run completes
+    python benchmarks/reliability.py fusion-freeze   # the same for fusion
+    python benchmarks/reliability.py startup    # launch -> first estimate: zygote against
+                                                #   parallel (and staged) start, CPU s per
+                                                #   service start, total PSS
+    python benchmarks/reliability.py startup-load --burners 12   # the same with 12 CPU
+                                                #   burners beside it: the default
+                                                #   start-up deadline holds
     python benchmarks/reliability.py all --repeats 2
 
 It measures whatever the checked-out code does (the services' restart behaviour, the
@@ -28,82 +36,39 @@ import argparse
 import math
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
 import zenoh
+from util_reliability import (
+    at_epoch,
+    back_after,
+    back_epoch,
+    burners,
+    errors,
+    finish,
+    kill_at,
+    make,
+    pss_mb,
+    statuses,
+    stop_burners,
+    table,
+    total_cpu,
+)
 
 from toatrack import messages, transport
-from toatrack.launch import Runner
 from toatrack.model import TARGET_ID
 from toatrack.recording import read_entities
 
-CASES = ("anchor", "fusion", "mobile", "recorder", "router", "flood", "startup")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def make(out: Path, name: str, *, epochs: int = 60, speed: float = 5.0, secure=False,
-         **kw) -> Runner:
-    return Runner("example1", run_id=f"rel-{name}-{int(time.time() * 1000) % 10**8}",
-                  out=out, port=free_port(), speed=speed, epochs=epochs, estimator=None,
-                  log=None, anchor_args=["--jitter", "none"], secure=secure, **kw)
-
-
-def kill_at(r: Runner, name: str, epoch: int, box: dict) -> threading.Thread:
-    """A thread that SIGKILLs child `name` once the run reaches `epoch` (the runner's
-    main loop, in wait_done, notices and restarts it: this thread only kills)."""
-
-    def go():
-        end = time.time() + 120
-        while time.time() < end and r.current_epoch() < epoch:
-            time.sleep(0.01)
-        proc = r.children[name].proc
-        box["epoch"] = r.current_epoch()
-        box["t"] = time.time()
-        os.killpg(proc.pid, signal.SIGKILL)
-
-    t = threading.Thread(target=go, daemon=True)
-    t.start()
-    return t
-
-
-def finish(r: Runner) -> dict:
-    try:
-        done = r.wait_done()
-    finally:
-        r.shutdown()
-    return {"completed": done, "failure": r.failure, "incidents": r.incidents}
-
-
-def back_after(r: Runner, name: str) -> float:
-    for inc in r.incidents:
-        if inc.get("process") == name and "back_after_s" in inc:
-            return inc["back_after_s"]
-    return math.nan
-
-
-def back_epoch(r: Runner, name: str) -> int:
-    """The epoch the run was at when the restarted process's tokens were back up."""
-    for inc in r.incidents:
-        if inc.get("process") == name and "back_at_epoch" in inc:
-            return inc["back_at_epoch"]
-    return r.epochs
-
-
-def statuses(r: Runner) -> list[str]:
-    return [r.estimates[j].status if j in r.estimates else "missing" for j in range(r.epochs)]
+CASES = ("anchor", "fusion", "mobile", "recorder", "router", "flood", "anchor-freeze",
+         "fusion-freeze", "startup", "startup-load")
 
 
 # --------------------------------------------------------------------------- cases
@@ -126,16 +91,6 @@ def case_anchor(out: Path) -> dict:
             "completed": int(res["completed"]), "goal": while_down + after <= 1}
 
 
-def _errors(r: Runner, emitter: str) -> dict[int, float]:
-    truth = r.truth.get(emitter, {})
-    out = {}
-    for j, e in r.estimates.items():
-        p = e.position if emitter == TARGET_ID else e.mobiles.get(emitter)
-        if p is not None and j in truth and e.status == "ok":
-            out[j] = math.dist(p, truth[j])
-    return out
-
-
 def case_fusion(out: Path) -> dict:
     r = make(out, "fusion")
     assert r.start(), r.failure
@@ -147,7 +102,7 @@ def case_fusion(out: Path) -> dict:
     gap = sum(1 for j in range(k, r.epochs) if st[j] == "missing")
     worst, n_off = 0.0, 0
     for emitter in [TARGET_ID, *r.sc.mobile_ids]:
-        err = _errors(r, emitter)
+        err = errors(r, emitter)
         before = [v for j, v in err.items() if j < k]
         sigma = math.sqrt(statistics.fmean(v * v for v in before)) if before else math.nan
         after = [v for j, v in err.items() if j >= k]
@@ -176,7 +131,7 @@ def case_mobile(out: Path) -> dict:
     k = box.get("epoch", 15)
     if not [j for j in epochs if j > k]:
         jump = math.nan  # it never published again: nothing to compare
-    off = [v for j, v in _errors(r, "mobile/0").items() if j > k]
+    off = [v for j, v in errors(r, "mobile/0").items() if j > k]
     return {"position jump (m)": max(jump, 0.0) if jump == jump else jump,
             "max ok mobile error after (m)": max(off, default=math.nan),
             "down (s)": back_after(r, "mobile-0"), "completed": int(res["completed"]),
@@ -300,110 +255,133 @@ def _has_anchor_groups() -> bool:
     return "--ids" in p.stdout
 
 
-CLK_TCK = os.sysconf("SC_CLK_TCK")
+def case_freeze(out: Path, victim: str, seconds: float = 3.0, at: int = 15) -> dict:
+    """SIGSTOP `victim` for `seconds` at epoch `at`, then SIGCONT: when the runner reports
+    it (after its answer deadline), the epochs not "ok" after SIGCONT, the services marked
+    lost meanwhile, whether the run completes and its verdict."""
+    r = make(out, f"freeze-{victim}", secure=True)
+    assert r.start(), r.failure
+    box: dict = {}
+
+    def freeze() -> None:
+        pid = r.children[victim].proc.pid
+        os.killpg(pid, signal.SIGSTOP)
+        time.sleep(seconds)
+        os.killpg(pid, signal.SIGCONT)
+        box["cont_epoch"] = r.current_epoch()
+
+    at_epoch(r, at, freeze, box).join(timeout=300)
+    res = finish(r)
+    v = r.verdict(r.summary())
+    st = statuses(r)
+    cont = box.get("cont_epoch", r.epochs)
+    after = [j for j in range(cont, r.epochs) if st[j] != "ok"]
+    silent = next((i for i in r.incidents if i["kind"] == "silent" and i["process"] == victim),
+                  None)
+    reported = (r.t_start + silent["t"] - box["t"]) if silent and r.t_start else math.nan
+    log = (r.run_dir / "launch.log").read_text().splitlines()
+    lost = sum(1 for ln in log if " lost" in ln and victim.replace("-", "/") not in ln)
+    cap = (r.summary() or {}).get("capture_epoch")
+    return {"reported after (s)": reported, "answer deadline (s)": r.children[victim].spec.answer_s,
+            "silent for (s)": silent.get("back_after_s", math.nan) if silent else math.nan,
+            "restarted": r.children[victim].restarts, "not ok after SIGCONT": len(after),
+            "others marked lost": lost, "capture epoch": -1 if cap is None else cap,
+            "completed": int(res["completed"]), "exit": v.code,
+            "goal": reported <= r.children[victim].spec.answer_s + 1.0 and len(after) <= 3
+            and res["completed"]}
 
 
-def cpu_seconds(pids: list[int]) -> float:
-    """utime + stime of the given (live) processes, from /proc."""
-    total = 0.0
-    for pid in pids:
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / CLK_TCK
-        except (FileNotFoundError, IndexError, ProcessLookupError):
-            pass
-    return total
-
-
-def case_startup(out: Path, mode: str = "parallel", per_process: int = 1) -> dict:
+def case_startup(out: Path, mode: str = "parallel", per_process: int = 1,
+                 estimator: str | None = None, load: int = 0) -> dict:
     """Launch (the Runner made: keys included) -> every service ready, -> first estimate;
-    and the CPU seconds the children had spent by the first estimate (over 2 cores: the
-    floor of the start-up time)."""
-    t0 = time.time()
-    r = make(out, f"start-{mode}", epochs=8, start_mode=mode, anchors_per_process=per_process,
-             secure=True)
-    ok = r.start()
-    cpu = math.nan
-    if ok:
-        end = time.time() + 30
-        while r.t_first_estimate is None and time.time() < end:
-            time.sleep(0.01)
-        cpu = cpu_seconds([c.proc.pid for c in r.children.values()])
-    res = finish(r) if ok else {"completed": False}
+    the CPU seconds each process had spent when it went ready (anchors: the most any
+    spent), those of every process by the first estimate (the zygote's included), and
+    the total PSS then. `load`: that many CPU burners run beside it."""
+    hogs = burners(load)
+    try:
+        t0 = time.time()
+        r = make(out, f"start-{mode}", epochs=8, start_mode=mode,
+                 anchors_per_process=per_process, secure=True, estimator=estimator)
+        ok = r.start()
+        cpu = pss = math.nan
+        if ok:
+            end = time.time() + 60
+            while r.t_first_estimate is None and time.time() < end:
+                time.sleep(0.01)
+            pids = [p for p in r.pids() if Path(f"/proc/{p}").exists()]
+            cpu, pss = total_cpu(pids), pss_mb(pids)
+        res = finish(r) if ok else {"completed": False}
+    finally:
+        stop_burners(hogs)
+    starts = {c.name: c.start_cpu_s for c in r.children.values() if c.start_cpu_s is not None}
+    anchors = [v for k, v in starts.items() if k.startswith("anchor")]
     first = r.t_first_estimate - t0 if r.t_first_estimate else math.nan
-    ready = r.t_ready - t0 if r.t_ready else math.nan
-    clock = r.t_clock - t0 if r.t_clock else math.nan
-    return {"mode": f"{mode}, {per_process} anchor(s)/process", "processes": len(r.children),
-            "ready (s)": ready, "clock starts (s)": clock, "first estimate (s)": first,
-            "children CPU by then (s)": cpu, "load average": os.getloadavg()[0],
+    return {"mode": f"{mode}, {per_process} anchor(s)/process"
+                    + (f", {estimator}" if estimator else ""),
+            "processes": len(r.children), "ready (s)": (r.t_ready or math.nan) - t0,
+            "first estimate (s)": first, "CPU s by then (all)": cpu,
+            "start CPU s, anchor (max)": max(anchors, default=math.nan),
+            "start CPU s, fusion": starts.get("fusion", math.nan),
+            "start CPU s, recorder": starts.get("recorder", math.nan),
+            "PSS (MB)": pss, "load average": os.getloadavg()[0],
             "completed": int(res["completed"]), "goal": first <= 3.0}
 
 
-# --------------------------------------------------------------------------- report
+def startup_variants(out: Path, args: argparse.Namespace) -> list[tuple[str, Callable]]:
+    load = args.burners if args.case == "startup-load" else 0
+    est = args.estimator
+    out_v: list[tuple[str, Callable]] = [
+        (f"startup {m}" + (f", load +{load}" if load else ""),
+         lambda m=m: case_startup(out, m, estimator=est, load=load))
+        for m in ("zygote", "parallel") + (("staged",) if args.staged else ())]
+    if args.case == "startup" and _has_anchor_groups():
+        out_v.append(("startup parallel, 15 anchors/process",
+                      lambda: case_startup(out, "parallel", 15, estimator=est)))
+    return out_v
+
+def variants(case: str, out: Path, args: argparse.Namespace) -> list[tuple[str, Callable]]:
+    if case == "router":
+        v: list[tuple[str, Callable]] = [("router", lambda: case_router(out, False))]
+        if args.secure or args.case == "all":
+            v.append(("router (secure)", lambda: case_router(out, True)))
+        return v
+    if case in ("startup", "startup-load"):
+        return startup_variants(out, args)
+    if case.endswith("-freeze"):
+        victim = {"anchor-freeze": "anchor-3", "fusion-freeze": "fusion"}[case]
+        return [(case, lambda: case_freeze(out, victim, args.seconds))]
+    fn = globals()[f"case_{case}"]
+    return [(case, lambda: fn(out))]
 
 
-def spread(values) -> str:
-    v = [x for x in values if isinstance(x, int | float) and x == x]
-    if not v:
-        return str(values[0]) if values else "-"
-    if all(isinstance(x, int) for x in v) and min(v) == max(v):
-        return str(v[0])
-    med = statistics.median(v)
-    return f"{med:.2f} ({min(v):.2f}-{max(v):.2f})" if len(v) > 1 else f"{med:.2f}"
-
-
-def table(name: str, rows: list[dict]) -> str:
-    keys = [k for k in rows[0] if k != "goal"]
-    goal = sum(bool(r["goal"]) for r in rows)
-    head = "| case | " + " | ".join(keys) + " | goal met |"
-    line = "|---" * (len(keys) + 2) + "|"
-    cells = []
-    for k in keys:
-        vals = [r[k] for r in rows]
-        cells.append(spread(vals) if not isinstance(vals[0], str) else
-                     " / ".join(dict.fromkeys(str(v) for v in vals)))
-    return "\n".join([head, line, f"| {name} | " + " | ".join(cells)
-                      + f" | {goal}/{len(rows)} |"])
-
-
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("case", choices=(*CASES, "all"))
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--secure", action="store_true", help="router: also in secure client mode")
+    p.add_argument("--seconds", type=float, default=3.0, help="freeze cases: SIGSTOP this long")
+    p.add_argument("--burners", type=int, default=12, help="startup-load: CPU burners")
+    p.add_argument("--estimator", default=None, help="startup: fusion's (default map)")
+    p.add_argument("--staged", action="store_true", help="startup: also the staged start")
     args = p.parse_args(argv)
     cases = CASES if args.case == "all" else (args.case,)
-    out_tables = []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         for case in cases:
-            variants: list[tuple[str, callable]] = []
-            if case == "router":
-                variants = [("router", lambda: case_router(out, False))]
-                if args.secure or args.case == "all":
-                    variants.append(("router (secure)", lambda: case_router(out, True)))
-            elif case == "startup":
-                variants = [("startup staged", lambda: case_startup(out, "staged")),
-                            ("startup parallel", lambda: case_startup(out, "parallel"))]
-                if _has_anchor_groups():
-                    variants.append(("startup parallel, 15 anchors/process",
-                                     lambda: case_startup(out, "parallel", 15)))
-            else:
-                fn = globals()[f"case_{case}"]
-                variants = [(case, lambda fn=fn: fn(out))]
-            rows: dict[str, list[dict]] = {name: [] for name, _ in variants}
+            vs = variants(case, out, args)
+            rows: dict[str, list[dict]] = {name: [] for name, _ in vs}
             for rep in range(args.repeats):  # interleaved, so the load falls on each alike
-                for name, fn in variants:
+                for name, fn in vs:
                     try:
                         rows[name].append(fn())
                     except AssertionError as exc:
                         print(f"  {name} repeat {rep}: {exc}", file=sys.stderr)
-                    print(f"  {name} repeat {rep} done", file=sys.stderr)
+                    print(f"  {name} repeat {rep} done (load {os.getloadavg()[0]:.1f})",
+                          file=sys.stderr)
             for name, rs in rows.items():
                 if rs:
-                    out_tables.append(table(name, rs))
-                    print(out_tables[-1] + "\n", flush=True)
+                    print(table(name, rs) + "\n", flush=True)
     return 0
 
 

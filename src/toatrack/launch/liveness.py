@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .. import transport
 from ..services import topology
 from .base import MAX_RESTARTS, Child, signal_group
 from .start import Starter
@@ -35,6 +36,8 @@ class Liveness(Starter):
         self._silent: dict[str, dict] = {}  # process name -> its open "silent" incident
 
     def _check_liveness(self, now: float) -> None:
+        if self.target_status.get("state") == "done":
+            return  # the run is ending: services stop as they finish
         for c in self.children.values():
             if c.proc is None or c.expected_exit or c.down_since is not None:
                 continue
@@ -70,6 +73,9 @@ class Liveness(Starter):
             self._silent[c.name] = inc = {"kind": "silent", "process": c.name,
                                           "since": round(last - (self.t_start or 0.0), 3),
                                           "process_state": state, "restarted": False}
+            if not state.startswith("stopped"):  # running but silent: where is it stuck?
+                signal_group(c.proc.pid, transport.STACKS_SIGNAL)
+                what += "; its threads' stacks are in launch.log"
             self.warn(f"{c.name} has not answered its health query for {silent:.1f} s "
                       f"({what}; deadline {c.spec.answer_s:g} s)", **inc)
             inc = self.incidents[-1]

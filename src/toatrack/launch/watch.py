@@ -110,6 +110,9 @@ class Watcher(RunState):
         while self.session is not None and self.phase not in ("stopping", "stopped"):
             t0 = time.time()
             got = self.poll_once()
+            took = time.time() - t0
+            if took > 1.0 and self.phase == "running":  # the runner's own side of a silence
+                self.say("launch", f"health poll took {took:.1f} s ({len(got)} answers)")
             if "recorder/0" in got:
                 self.recorder_status = got["recorder/0"]
                 self._recorder_seen = time.time()
