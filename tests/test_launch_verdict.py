@@ -121,3 +121,24 @@ def test_the_runner_modules_are_small_and_simple():
                 missing = [a.arg for a in args if a.annotation is None
                            and a.arg not in ("self", "cls")]
                 assert not missing and node.returns is not None, (path.name, node.name)
+
+
+def test_the_catalogue_and_the_summary_name_a_disruption(tmp_path, finished, capsys):
+    import json
+
+    from toatrack import cli
+    from toatrack.console import plain_summary
+
+    finished.fusion_status = {"last_epoch": 19, "estimated": 20, "disrupted": 4}
+    v = finished.verdict(summary(predicted=2))
+    rec = finished.record(v.status, v.reason, v.code, disrupted=v.disrupted)
+    d = tmp_path / "cat" / "r-dis"
+    d.mkdir(parents=True)
+    (d / "launch.json").write_text(json.dumps({**rec, "run": "r-dis"}))
+    (d / "summary.json").write_text(json.dumps({**summary(predicted=2), "run": "r-dis",
+                                                "epochs": 20, "epochs_truth": 20}))
+    assert cli.main(["runs", str(tmp_path / "cat")]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("r-dis"))
+    assert "completed: estimates disrupted: fusion counts 4 epochs disrupted" in line
+    text = plain_summary(summary(predicted=2), rec)
+    assert "status            completed: estimates disrupted: " in text

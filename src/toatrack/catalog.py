@@ -77,7 +77,10 @@ class RunEntry:
             return "incomplete: the runner did not finish (killed?)"
         if rec.get("status"):
             if rec["status"] == "completed":
-                return "completed" + (" (restarts)" if rec.get("restarts") else "")
+                dis = rec.get("disrupted")
+                return ("completed" + (" (restarts)" if rec.get("restarts") else "")
+                        + (f": {rec.get('reason')}" if isinstance(dis, dict)
+                           and dis.get("estimates") and rec.get("reason") else ""))
             return f"incomplete: {rec.get('reason') or 'no reason recorded'}"
         if s is None:
             return "incomplete: no summary.json"
