@@ -36,7 +36,8 @@ class Starter(Reporter):
         """The pre-forked interpreter (start mode "zygote"); without one (it failed to
         start) every service is started as in the parallel mode."""
         try:
-            self.zygote = Zygote(self.child_env(), log=lambda line: self.say("zygote", line))
+            self.zygote = Zygote(self.child_env(), log=lambda line: self.say("zygote", line),
+                                 scenario=(self.scenario_arg, self.overrides))
             self.zygote.start()
         except OSError as exc:
             self.say("launch", f"no zygote ({exc}): starting every process directly")

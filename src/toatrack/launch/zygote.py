@@ -17,6 +17,7 @@ output pipe passed as SCM_RIGHTS): {"argv": [...], "env": {...}} -> {"pid": N} o
 
 from __future__ import annotations
 
+import gc
 import importlib
 import json
 import os
@@ -79,8 +80,10 @@ class ForkedProc:
 class Zygote:
     """The runner's handle on a zygote process (started with `start`)."""
 
-    def __init__(self, env: dict[str, str], log: Any = None) -> None:
+    def __init__(self, env: dict[str, str], log: Any = None,
+                 scenario: tuple[str, list[str]] | None = None) -> None:
         self.env = env
+        self.scenario = scenario  # (scenario, overrides): loaded once before any fork
         self.proc: subprocess.Popen[bytes] | None = None
         self.sock: socket.socket | None = None
         self._lock = threading.Lock()
@@ -93,9 +96,10 @@ class Zygote:
         mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         env = {**os.environ, **self.env, "PYTHONUNBUFFERED": "1"}
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        warm = json.dumps(list(self.scenario) if self.scenario else None)
         self.proc = subprocess.Popen(
             [sys.executable, "-P", "-c", "import sys; from toatrack.launch.zygote import serve; "
-             f"sys.exit(serve({theirs.fileno()}))"],
+             f"sys.exit(serve({theirs.fileno()}, sys.argv[1]))", warm],
             pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, env=env, start_new_session=True)
         theirs.close()
@@ -206,13 +210,30 @@ def _fork_service(argv: list[str], env: dict[str, str], out_fd: int, parent: int
     return int(text)
 
 
-def serve(fd: int) -> int:
+def preload(warm: str) -> None:
+    """Import what the services import, and load the run's scenario once (what that
+    imports lazily: the estimator registry, scipy, Clarabel); then freeze the heap, so the
+    children's garbage collections do not touch (and copy) the shared pages."""
+    for name in PRELOAD:
+        importlib.import_module(name)
+    spec = json.loads(warm)
+    if spec:
+        from ..scenario import ScenarioError, load_scenario
+
+        try:
+            load_scenario(spec[0], spec[1])
+        except ScenarioError:
+            pass  # the runner refused it already; a service will say so itself
+    gc.collect()
+    gc.freeze()
+
+
+def serve(fd: int, warm: str = "null") -> int:
     """The zygote's loop: preload, then fork a service per request until the socket closes."""
     transport.adopt_parent(signal.SIGKILL)  # dies with the runner
     parent = os.getppid()
     t0 = time.process_time()
-    for name in PRELOAD:
-        importlib.import_module(name)
+    preload(warm)
     print(f"zygote ready: {len(sys.modules)} modules in {time.process_time() - t0:.2f} "
           f"CPU s (pid {os.getpid()})", flush=True)
     sock = socket.socket(fileno=fd)
