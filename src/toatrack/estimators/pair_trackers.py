@@ -27,7 +27,7 @@ held out.
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, Any
 
 import msgspec
 import numpy as np
@@ -109,6 +109,7 @@ class _CvFilter(PairTracker):
     noise are written into preallocated arrays through flat indices."""
 
     extra = 0  # error states after [x, v]
+    settings: Any  # the subclass's settings Struct (process_noise, ...)
 
     def _alloc(self) -> None:
         m, k = self.m, self.extra

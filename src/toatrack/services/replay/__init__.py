@@ -44,7 +44,7 @@ def publish(flight: Flight, run: str, start: float, speed: float,
         if wait > 0:
             sleep(wait)
         sent = clock()
-        msg.sent = sent  # type: ignore[union-attr]
+        msg.sent = sent
         put(kind, msg, sent)
         n += kind == "tdoa"
     return n

@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     def on_truth(s) -> None:
         try:
             m = messages.decode(messages.EMISSION, bytes(s.payload), run)
+            assert isinstance(m, messages.Emission)
             truth.append((m.t_emit, list(m.position)))
         except messages.InvalidMessage as exc:
             counts.drop(messages.EMISSION, exc, str(s.key_expr))
@@ -88,8 +89,10 @@ def main(argv: list[str] | None = None) -> int:
                                                               if core._trk else {}),
                  used=core._trk.used if core._trk else 0)
     sc: dict = {"flight": flight.name, "tracker": args.tracker}
-    if flight.truth is not None and flight.truth.takeoff() is not None and len(out.t):
-        sc = score(flight, out, flight.truth.takeoff(), flight.truth.landing())
+    up = flight.truth.takeoff() if flight.truth is not None else None
+    down = flight.truth.landing() if flight.truth is not None else None
+    if up is not None and down is not None and len(out.t):
+        sc = score(flight, out, up, down)
         sc["tracker"] = args.tracker
     lat = {"pair_p50_ms": 1e3 * float(np.median(lat_pair)) if lat_pair else None,
            "estimate_p50_ms": 1e3 * float(np.median(lat_est)) if lat_est else None,
