@@ -139,3 +139,15 @@ def test_decoded_log_drives_the_tracker_like_the_arrays(tmp_path):
     data, an, truth = synthetic_flight(duration=6.0, rate=200.0)
     td = parse_eventlog(data).event("estTDOA")
     np.testing.assert_array_equal(td["idA"], truth["a"])
+
+
+@pytest.mark.parametrize("name", ["map", "ekf"])
+def test_covariance_scale_scales_the_reported_covariance_only(tmp_path, name):
+    """The calibration multiplies what is reported (and so the NEES divides by it); the
+    track itself, gates and updates included, is the same."""
+    f, _ = _flight(tmp_path, noise=0.05)
+    a = run_flight(make_tracker(name, f.anchors), f.pairs, start=2.2)
+    b = run_flight(make_tracker(name, f.anchors, {"covariance_scale": 2.5}), f.pairs,
+                   start=2.2)
+    np.testing.assert_array_equal(a.position, b.position)
+    np.testing.assert_allclose(b.covariance, 2.5 * a.covariance, rtol=1e-12)

@@ -81,6 +81,12 @@ class PairMapSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, k
     anchor_error_std: Annotated[tuple[float, ...], _M(description=(
         "a calibration: each anchor's error-state std (m) instead of error_std; empty: "
         "error_std for all"))] = ()
+    covariance_scale: Annotated[float, _M(gt=0, description=(
+        "a calibration of the reported position covariance: what position_cov() returns "
+        "is the filter's own times this (gates and updates keep the filter's own). A "
+        "flight's errors are correlated over about a second (multipath of a moving tag), "
+        "which a per-pair noise model does not hold, so the filter's own covariance is "
+        "too small; fitted on the tuning flights' NEES (benchmarks/util_flights.py)"))] = 1.0
 
 
 class PairEkfSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
@@ -89,6 +95,12 @@ class PairEkfSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, k
     process_noise: Annotated[float, _M(gt=0, description=(
         "white-acceleration PSD (m^2/s^3)"))] = 1.0
     noise_std: Annotated[float, _M(gt=0, description="std of a pair (m)")] = 0.4
+    covariance_scale: Annotated[float, _M(gt=0, description=(
+        "a calibration of the reported position covariance: what position_cov() returns "
+        "is the filter's own times this (gates and updates keep the filter's own). A "
+        "flight's errors are correlated over about a second (multipath of a moving tag), "
+        "which a per-pair noise model does not hold, so the filter's own covariance is "
+        "too small; fitted on the tuning flights' NEES (benchmarks/util_flights.py)"))] = 1.0
     gate: Annotated[float, _M(gt=0, description=(
         "chi-square gate: innovation beyond this many predicted stds is rejected"))] = 5.0
     glitch_m: Annotated[float, _M(gt=0, description=(
@@ -137,8 +149,9 @@ class _CvFilter(PairTracker):
         return self.x[self.m:2 * self.m].copy()
 
     def position_cov(self) -> np.ndarray:
+        """The reported covariance: the filter's own times settings.covariance_scale."""
         m = self.m
-        return self.P[:m, :m].copy()
+        return self.settings.covariance_scale * self.P[:m, :m]
 
     def _start_cv(self, fix: Fix, pos_std: float, vel_std: float) -> None:
         m = self.m
