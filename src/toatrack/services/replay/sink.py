@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     time.sleep(0.5)
     session.put(f"toatrack/{run}/replay/ready", b"ready")
     last_sent: dict[int, float] = {}
+    cpu = [0.0]  # the tracking's CPU time (this thread's, in core.take)
     while True:
         try:
             arrived, payload = inbox.get(timeout=0.1)
@@ -73,7 +74,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         lat_pair.append(arrived - msg.sent)
         last_sent[len(core.rows)] = msg.sent
+        c0 = time.thread_time()
         rows = core.take(msg)
+        cpu[0] += time.thread_time() - c0
         if rows:
             now = time.time()
             lat_est.append(now - last_sent.get(len(core.rows) - 1, msg.sent))
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                  np.array([r.covariance for r in core.rows]), start=float(args.start),
                  acquired_at=float(args.start), rejected=dict(core._trk.rejected
                                                               if core._trk else {}),
-                 used=core._trk.used if core._trk else 0)
+                 used=core._trk.used if core._trk else 0, pairs=len(lat_pair), cpu_s=cpu[0])
     sc: dict = {"flight": flight.name, "tracker": args.tracker}
     up = flight.truth.takeoff() if flight.truth is not None else None
     down = flight.truth.landing() if flight.truth is not None else None
