@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import signal
 from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
-if TYPE_CHECKING:
-    from .writer import RunRecording
+
+class Closable(Protocol):
+    """What is closed on a signal: a writer.RunRecording (not imported: the writer imports
+    this module)."""
+
+    def close(self, stop: dict | None = None) -> None: ...
 
 
 def install_close_on_signal(
-    rec: RunRecording,
+    rec: Closable,
     signals: Iterable[int] = (signal.SIGTERM, signal.SIGINT),
 ) -> Callable[[], None]:
     """On SIGTERM/SIGINT close `rec` (so the file is complete), then behave as before: call the
