@@ -16,17 +16,31 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from . import metrics
 from .model import TARGET_ID, Estimate
 
-if TYPE_CHECKING:
-    from .simulator import RunTrace
+
+class Trace(Protocol):
+    """What `score_trace` reads of an offline run: a simulator.RunTrace (not imported: the
+    simulator imports this module)."""
+
+    @property
+    def truth_target(self) -> np.ndarray: ...  # (E, m)
+
+    @property
+    def truth_mobiles(self) -> Mapping[str, np.ndarray]: ...  # id -> (E, m)
+
+    @property
+    def estimates(self) -> Sequence[Estimate]: ...  # one per epoch
+
+    @property
+    def statuses(self) -> list[str]: ...
 
 
 @dataclass(frozen=True)
@@ -238,7 +252,7 @@ def _rejected(estimates: Iterable[Estimate]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-def score_trace(trace: RunTrace) -> RunScore:
+def score_trace(trace: Trace) -> RunScore:
     """An offline run (simulator.RunTrace): every epoch has its truth and its estimate."""
     y = np.asarray(trace.truth_target, dtype=float)
     epochs, dim = y.shape
