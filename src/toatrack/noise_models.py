@@ -19,10 +19,10 @@ noise as the offline simulator.
   comes from and how the dataset's TDOA statistics were mapped onto single links.
 
 Per-TOA Fisher information (for the PCRB) is `model.toa_information(distances)`: an
-(N, 2, 2) array over (d, t0), the same form as `pcrb.FisherTable` (so it can be passed as
-`pcrb.measurement_information(..., table=model.toa_information)`), or None where no bound
+(N, 2, 2) array over (d, t0), the same form as `noise_info.FisherTable` (so it can be
+passed as `pcrb.measurement_information(..., table=model.toa_information)`), or None where no bound
 exists (`model.bound_note()` says why):
-  * paper, half-normal: pcrb's exact skew-normal quadrature; paper, uniform: None (hard
+  * paper, half-normal: noise_info's exact skew-normal quadrature; paper, uniform: None (hard
     edges that move with d and t0).
   * uwb: the error does not depend on d, so both scores are -g'(e) and the matrix is
     I [[1, 1], [1, 1]] with I the location information of the jitter: gaussian 1/s^2,
@@ -186,16 +186,17 @@ class PaperNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                 f"({self.sensing_db:g} dB), {self.distribution}")
 
     def toa_information(self, distances) -> np.ndarray | None:
-        """Exact per-TOA information over (d, t0) from pcrb's skew-normal quadrature; None
+        """Exact per-TOA information over (d, t0) from noise_info's skew-normal quadrature; None
         for uniform noise (hard edges that move with d and t0: no Fisher information)."""
         if self.distribution == "uniform":
             return None
-        from . import pcrb  # lazy: pcrb imports the estimators
+        from . import noise_info  # lazy: a service start must not pay for scipy
         d = np.atleast_1d(np.asarray(distances, dtype=float))
         if d.size <= 16:  # a few distances: direct quadrature beats building a table
-            return np.array([pcrb.toa_information_exact(float(x), self.sigma_p, self.sigma_s)
+            return np.array([noise_info.toa_information_exact(float(x), self.sigma_p,
+                                                              self.sigma_s)
                              for x in d.ravel()]).reshape(d.shape + (2, 2))
-        table = pcrb.fisher_table(self.sigma_p, self.sigma_s, float(np.max(d, initial=1.0)))
+        table = noise_info.fisher_table(self.sigma_p, self.sigma_s, float(np.max(d, initial=1.0)))
         return table(d)
 
     def bound_note(self) -> str:

@@ -31,7 +31,8 @@ log p(r | d, t0) = g(r - t0 - d; d) with g = log f, so
     score_t0 = -g_e,    score_d = g_d - g_e.
 The 2 x 2 Fisher information of one TOA over (d, t0) is E[score score^T], computed by
 numerical integration over e (scipy quad_vec) on a grid of d and interpolated
-(`FisherTable`). The chain rule d d_i / d y = u_i = (y - x_i) / d_i maps it onto (y, t0);
+(`FisherTable`; these per-TOA functions live in noise_info.py, re-exported here). The
+chain rule d d_i / d y = u_i = (y - x_i) / d_i maps it onto (y, t0);
 the receivers are independent given (y, t0). The unknown emission time t0 is a nuisance
 with prior N(., (c emission_time_std)^2), independent across epochs: its prior information
 is added to the t0 entry and the Schur complement onto y gives the m x m J_y. The state
@@ -56,146 +57,28 @@ computed: `measurement_information` returns None and the PCRB is NaN / None with
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-from scipy import integrate, special
 
 from .estimators.kalman import cv_model, resolve_process_noise
+from .noise_info import FisherTable as FisherTable  # one TOA's information: noise_info.py
+from .noise_info import fisher_table, toa_information_exact, toa_information_gaussian
+from .noise_info import log_density as log_density
+from .noise_info import residual_scores as residual_scores
+from .noise_info import toa_scores as toa_scores
 from .trajectories import Trajectory
 
 KINDS = ("exact", "gaussian-surrogate")
 # per-TOA information over (d, t0) at distances d, (N, 2, 2): a FisherTable, or a noise
 # model's toa_information (None where that model has no Fisher information)
 InformationTable = Callable[[np.ndarray], "np.ndarray | None"]
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 UNIFORM_NOTE = ("PCRB undefined for uniform noise: the TOA density has hard edges whose "
                 "location depends on the state, so the Fisher information is infinite "
                 "(regularity conditions fail); no bound is reported")
-
-
-# --------------------------------------------------------------------------- one TOA
-
-
-def _params(d, sigma_p: float, sigma_s: float):
-    d = np.asarray(d, dtype=float)
-    w2 = d * d * sigma_p**2 + sigma_s**2
-    w = np.sqrt(w2)
-    lam = d * sigma_p / (sigma_s * w)
-    dw = d * sigma_p**2 / w  # d w / d d
-    dlam = sigma_p * sigma_s / (w2 * w)  # d lambda / d d
-    return w, lam, dw, dlam
-
-
-def log_density(e, d, sigma_p: float, sigma_s: float):
-    """log f(e; d) of the residual e = d n + eps (skew-normal, see the module docstring)."""
-    w, lam, _, _ = _params(d, sigma_p, sigma_s)
-    e = np.asarray(e, dtype=float)
-    return (math.log(2.0) - np.log(w) - _LOG_SQRT_2PI - 0.5 * (e / w) ** 2
-            + special.log_ndtr(lam * e))
-
-
-def _mills(z):
-    """phi(z) / Phi(z), stable for very negative z."""
-    return np.exp(-0.5 * z * z - _LOG_SQRT_2PI - special.log_ndtr(z))
-
-
-def residual_scores(e, d, sigma_p: float, sigma_s: float):
-    """(g_e, g_d): partial derivatives of log f(e; d) w.r.t. e and w.r.t. d (at fixed e)."""
-    w, lam, dw, dlam = _params(d, sigma_p, sigma_s)
-    e = np.asarray(e, dtype=float)
-    m = _mills(lam * e)
-    g_e = -e / (w * w) + lam * m
-    g_d = (dw / w) * ((e / w) ** 2 - 1.0) + dlam * e * m
-    return g_e, g_d
-
-
-def toa_scores(e, d, sigma_p: float, sigma_s: float):
-    """Scores of log p(r | d, t0) = log f(r - t0 - d; d) w.r.t. (d, t0), at residual e."""
-    g_e, g_d = residual_scores(e, d, sigma_p, sigma_s)
-    return g_d - g_e, -g_e
-
-
-def toa_information_exact(d: float, sigma_p: float, sigma_s: float) -> np.ndarray:
-    """2 x 2 Fisher information of one TOA over (d, t0), exact density, by quadrature."""
-    w, *_ = _params(d, sigma_p, sigma_s)
-    w = float(w)
-
-    def integrand(e):
-        s_d, s_t = toa_scores(e, d, sigma_p, sigma_s)
-        f = math.exp(float(log_density(e, d, sigma_p, sigma_s)))
-        return np.array([s_d * s_d, s_d * s_t, s_t * s_t]) * f
-
-    lo, hi = -14.0 * sigma_s, 14.0 * (w + sigma_s)
-    # The left tail has scale sigma_s, the right one scale w: split at the mode region.
-    a, _ = integrate.quad_vec(integrand, lo, 0.0, epsabs=0.0, epsrel=1e-10, limit=400)
-    b, _ = integrate.quad_vec(integrand, 0.0, hi, epsabs=0.0, epsrel=1e-10, limit=400)
-    v = a + b
-    return np.array([[v[0], v[1]], [v[1], v[2]]])
-
-
-def toa_information_gaussian(d, sigma_p: float, sigma_s: float) -> np.ndarray:
-    """Gaussian-surrogate 2 x 2 information over (d, t0): a Gaussian with the residual's
-    d-dependent mean and variance. NOT a lower bound (labelled alternative only)."""
-    d = np.asarray(d, dtype=float)
-    k = math.sqrt(2.0 / math.pi)
-    v = d * d * sigma_p**2 * (1.0 - 2.0 / math.pi) + sigma_s**2
-    dmean = 1.0 + sigma_p * k  # d E[r] / d d  (E[r] = t0 + d (1 + sigma_p sqrt(2/pi)))
-    dv = 2.0 * d * sigma_p**2 * (1.0 - 2.0 / math.pi)
-    out = np.empty(d.shape + (2, 2))
-    out[..., 0, 0] = dmean**2 / v + dv**2 / (2.0 * v * v)
-    out[..., 0, 1] = out[..., 1, 0] = dmean / v
-    out[..., 1, 1] = 1.0 / v
-    return out
-
-
-@dataclass
-class FisherTable:
-    """Exact per-TOA information over (d, t0), precomputed on a grid of d, interpolated.
-
-    The grid is d = 0 plus geometrically spaced values up to d_max; the three independent
-    entries are interpolated linearly. Distances beyond d_max are computed directly.
-    """
-
-    sigma_p: float
-    sigma_s: float
-    d_max: float
-    points: int = 160
-    grid: np.ndarray = field(init=False, repr=False)
-    values: np.ndarray = field(init=False, repr=False)
-
-    def __post_init__(self):
-        d_lo = min(1e-3, self.d_max / 10.0)
-        self.grid = np.concatenate([[0.0], np.geomspace(d_lo, self.d_max, self.points - 1)])
-        self.values = np.array([toa_information_exact(float(d), self.sigma_p, self.sigma_s)
-                                for d in self.grid])
-
-    def __call__(self, d) -> np.ndarray:
-        d = np.atleast_1d(np.asarray(d, dtype=float))
-        out = np.empty(d.shape + (2, 2))
-        for (i, j) in ((0, 0), (0, 1), (1, 1)):
-            out[..., i, j] = np.interp(d, self.grid, self.values[:, i, j])
-        out[..., 1, 0] = out[..., 0, 1]
-        beyond = d > self.d_max
-        for idx in np.flatnonzero(beyond):
-            out[idx] = toa_information_exact(float(d[idx]), self.sigma_p, self.sigma_s)
-        return out
-
-
-@functools.lru_cache(maxsize=16)
-def _cached_table(sigma_p: float, sigma_s: float, d_max: float, points: int) -> FisherTable:
-    return FisherTable(sigma_p, sigma_s, d_max, points)
-
-
-def fisher_table(sigma_p: float, sigma_s: float, d_max: float, points: int = 160
-                 ) -> FisherTable:
-    """A cached FisherTable covering [0, d_max] (d_max rounded up to a power of 2)."""
-    d_round = 2.0 ** math.ceil(math.log2(max(d_max, 1.0)))
-    return _cached_table(float(sigma_p), float(sigma_s), d_round, int(points))
 
 
 # --------------------------------------------------------------------------- per epoch
