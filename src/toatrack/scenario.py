@@ -13,7 +13,7 @@ Schema of the file (docs/schemas/scenario.json) is generated from the same Struc
 
 The `[estimator]` table holds `min_anchors` (shared by all estimators) and one sub-table
 per estimator family, e.g. `[estimator.sdp]`, `[estimator.kalman]`, each validated by the
-settings Struct its estimators declare in the registry (estimators/registry.py), so a
+settings Struct its estimators declare in the registry (estimator_registry.py), so a
 plug-in estimator brings its own table. Files written for the first release's flat keys
 (`[estimator] box_halfwidth = 2.0`, `kalman_process_noise = "auto"`, ...) still load: each
 flat key is moved to the sub-table its registry entry names (`legacy_keys`).
@@ -33,6 +33,7 @@ from typing import Annotated, Any, Literal, get_args, get_origin, get_type_hints
 import msgspec
 import numpy as np
 
+from . import estimator_registry
 from .model import anchor_id, mobile_id
 from .noise_models import UwbNoise
 
@@ -403,9 +404,7 @@ class Scenario:
 
     def estimator_settings(self, name: str) -> Any:
         """The settings Struct of estimator `name` (its registry entry's table)."""
-        from .estimators.registry import get
-
-        info = get(name)
+        info = estimator_registry.get(name)
         return None if info.table is None else getattr(self.estimator, info.table)
 
     def with_overrides(self, overrides: list[str]) -> Scenario:
@@ -475,7 +474,7 @@ def apply_override(raw: dict, item: str) -> None:
         parsed = value.strip()
     parts = key.split(".")
     if len(parts) == 2 and parts[0] == "estimator":
-        moved = _legacy_keys().get(parts[1])
+        moved = estimator_registry.legacy_keys().get(parts[1])
         if moved is not None:
             parts = ["estimator", *moved]
     node: Any = raw
@@ -493,12 +492,6 @@ def apply_override(raw: dict, item: str) -> None:
         node[last] = parsed
     else:
         raise ScenarioError(key, "cannot set a field here")
-
-
-def _legacy_keys() -> dict[str, tuple[str, str]]:
-    from .estimators.registry import legacy_keys
-
-    return legacy_keys()
 
 
 def parse_scenario(raw: dict, source: str = "") -> Scenario:
@@ -714,10 +707,8 @@ def _target_paths(f: ScenarioFile, source: str) -> list[tuple[str, TargetSpec]]:
 def _estimator_section(f: ScenarioFile, source: str) -> Any:
     """The [estimator] table through the registry's settings Structs (legacy flat keys
     moved to their sub-tables first)."""
-    from .estimators.registry import estimator_section_type, legacy_keys
-
     raw = copy.deepcopy(f.estimator)
-    for flat, (table, key) in legacy_keys().items():
+    for flat, (table, key) in estimator_registry.legacy_keys().items():
         if flat in raw:
             sub = raw.setdefault(table, {})
             if not isinstance(sub, dict):
@@ -728,7 +719,7 @@ def _estimator_section(f: ScenarioFile, source: str) -> Any:
             sub[key] = raw.pop(flat)
     dim = int(f.dimension)
     raw.setdefault("min_anchors", dim + 2)
-    section = _convert(raw, estimator_section_type(), "estimator", source)
+    section = _convert(raw, estimator_registry.estimator_section_type(), "estimator", source)
     n = len(f.anchors.positions) - len(set(f.anchors.disabled))
     if section.min_anchors < dim + 1:
         raise ScenarioError("estimator.min_anchors", f"must be >= {dim + 1}, got "
@@ -741,8 +732,6 @@ def _estimator_section(f: ScenarioFile, source: str) -> Any:
 
 def scenario_schema() -> dict:
     """JSON Schema of a scenario file (the [estimator] table from the registry)."""
-    from .estimators.registry import estimator_section_type
-
     def hook(tp):
         if tp is np.ndarray:
             return {"type": "array", "items": {"type": "number"}}
@@ -751,7 +740,8 @@ def scenario_schema() -> dict:
     (schema,), components = msgspec.json.schema_components(
         [ScenarioFile], schema_hook=hook, ref_template="#/$defs/{name}")
     (est,), est_components = msgspec.json.schema_components(
-        [estimator_section_type()], schema_hook=hook, ref_template="#/$defs/{name}")
+        [estimator_registry.estimator_section_type()], schema_hook=hook,
+        ref_template="#/$defs/{name}")
     components.update(est_components)
     components["ScenarioFile"]["properties"]["estimator"] = {
         **est, "description": components["ScenarioFile"]["properties"]["estimator"].get(

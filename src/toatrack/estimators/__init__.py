@@ -15,6 +15,7 @@ from .registry import (
     default_study,
     get,
     infos,
+    make,
     names,
     register,
     resolved,
@@ -34,8 +35,6 @@ def for_scenario(scenario: Scenario, name: str) -> Estimator:
     scenario hook applied (the Kalman process noise searched on tuning seeds if "auto").
     The simulator and fusion both build their estimators here, so they run the very same
     object."""
-    from .registry import make
-
     return make(name, scenario)
 
 
