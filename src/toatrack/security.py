@@ -37,7 +37,6 @@ import re
 import shutil
 import sys
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 
 from cryptography import x509
@@ -45,7 +44,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-CA_CERT, CA_KEY, POLICY, ROUTER_CONFIG = "ca.pem", "ca.key", "policy.json5", "router.json5"
+from .identity import CA_CERT, CA_KEY, POLICY, ROUTER_CONFIG, Identity, SecurityError
+
 DEFAULT_SANS = ("127.0.0.1", "localhost")
 DEFAULT_DAYS = 1.0  # certificate lifetime: a run lasts minutes (issue 15: was 30 days)
 CA_DIR_SUFFIX = "-ca"  # DIR's CA key lives in DIR-ca/, not beside the node keys
@@ -53,58 +53,6 @@ OBSERVER_CN = "observer-0"  # topology.observer_node().common_name
 OBSERVERS = "observers"  # RUN_DIR/observers/<name>/: one directory per observer issued
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9-]{0,62}$")
 KEY_MODE = 0o600
-
-
-class SecurityError(ValueError):
-    """Missing or unusable key material (one line, for the command line)."""
-
-
-@dataclass(frozen=True)
-class Identity:
-    """One participant's files in a secure directory."""
-
-    directory: Path
-    common_name: str
-
-    @property
-    def ca(self) -> Path:
-        return self.directory / CA_CERT
-
-    @property
-    def cert(self) -> Path:
-        return self.directory / f"{self.common_name}.pem"
-
-    @property
-    def key(self) -> Path:
-        return self.directory / f"{self.common_name}.key"
-
-    @property
-    def policy(self) -> Path:
-        return self.directory / POLICY
-
-    def check(self, need_policy: bool = False) -> Identity:
-        """Raise SecurityError naming the first missing file."""
-        want = [self.ca, self.cert, self.key] + ([self.policy] if need_policy else [])
-        for path in want:
-            if not path.is_file():
-                raise SecurityError(f"no {path.name} in {self.directory} (for "
-                                    f"{self.common_name}: generate it with python -m "
-                                    "toatrack.security)")
-        return self
-
-    def tls(self, root: str | Path | None = None) -> dict:
-        """Zenoh's `transport/link/tls` section: mutual TLS with this identity, on both
-        the links it accepts and the ones it opens. `root` rewrites the directory (the
-        path the files have where the config is used, e.g. inside a container)."""
-        base = Path(root) if root is not None else self.directory
-        cert, key = str(base / self.cert.name), str(base / self.key.name)
-        return {"root_ca_certificate": str(base / CA_CERT), "enable_mtls": True,
-                "listen_certificate": cert, "listen_private_key": key,
-                "connect_certificate": cert, "connect_private_key": key,
-                "verify_name_on_connect": True, "close_link_on_expiration": True}
-
-    def load_policy(self) -> dict:
-        return json.loads(self.policy.read_text())
 
 
 def _name(cn: str) -> x509.Name:

@@ -28,6 +28,7 @@ from typing import Any
 import zenoh
 
 from . import messages
+from .identity import Identity
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
@@ -120,11 +121,10 @@ SECURE_KEYS = (*(f"transport/link/tls/{k}" for k in TLS_KEYS), "transport/link/p
 
 
 def secure_identity(directory: Path | str | None, service: str, ident: str | int):
-    """The security.Identity of `service/ident` in a --secure directory (None: insecure)."""
+    """The Identity (identity.py, security.Identity) of `service/ident` in a --secure
+    directory (None: insecure)."""
     if directory is None:
         return None
-    from .security import Identity
-
     return Identity(Path(directory), f"{service}-{ident}")
 
 
