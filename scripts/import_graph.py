@@ -32,6 +32,7 @@ LAYERS: dict[str, int] = {
     "toatrack.messages": 0,
     "toatrack.scenario": 0,
     "toatrack.scenario_data": 0,
+    "toatrack.estimator_registry": 0,  # which estimators exist (they register themselves)
     "toatrack.settings": 0,
     "toatrack.speed": 0,
     # 1: the physics: noise models, measurement draws, trajectories, kinematics
@@ -56,11 +57,13 @@ LAYERS: dict[str, int] = {
     "toatrack.plots": 3,
     "toatrack.recording": 3,
     "toatrack.transport": 3,
-    "toatrack.security": 3,
+    "toatrack.identity": 3,  # a participant's files in a secure directory (the wire reads)
     "toatrack.schemas": 3,
     "toatrack.catalog": 3,
-    # 4: the services (each imports only what it runs: tests/test_service_imports.py)
+    # 4: the services (each imports only what it runs: tests/test_service_imports.py), and
+    # the key material of a run, made from their node table (services.topology)
     "toatrack.services": 4,
+    "toatrack.security": 4,
     # 5: the runner and its console
     "toatrack.launch": 5,
     "toatrack.console": 5,
