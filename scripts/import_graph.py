@@ -35,6 +35,9 @@ LAYERS: dict[str, int] = {
     "toatrack.estimator_registry": 0,  # which estimators exist (they register themselves)
     "toatrack.settings": 0,
     "toatrack.speed": 0,
+    "toatrack.flights": 0,  # a recorded flight's data (pairs, anchors, truth)
+    "toatrack.eventlog": 0,
+    "toatrack.pair_messages": 0,
     # 1: the physics: noise models, measurement draws, trajectories, kinematics
     "toatrack.noise_models": 1,
     "toatrack.noise_info": 1,
@@ -59,7 +62,11 @@ LAYERS: dict[str, int] = {
     "toatrack.transport": 3,
     "toatrack.identity": 3,  # a participant's files in a secure directory (the wire reads)
     "toatrack.schemas": 3,
-    "toatrack.catalog": 3,
+    # a recorded flight run offline (simulate's analogue), scored, recorded; its fusion core
+    "toatrack.flight_cli": 3,
+    "toatrack.flight_score": 3,
+    "toatrack.flight_recording": 3,
+    "toatrack.pair_fusion": 3,
     # 4: the services (each imports only what it runs: tests/test_service_imports.py), and
     # the key material of a run, made from their node table (services.topology)
     "toatrack.services": 4,
@@ -67,6 +74,7 @@ LAYERS: dict[str, int] = {
     # 5: the runner and its console
     "toatrack.launch": 5,
     "toatrack.console": 5,
+    "toatrack.catalog": 5,  # `toatrack runs` / `show`: the runs launch wrote, on its console
     # 6: the command line
     "toatrack.cli": 6,
     "toatrack.__main__": 6,
