@@ -21,7 +21,7 @@ from ..services import topology
 if TYPE_CHECKING:
     import zenoh
 
-    from .plan import RunPlan
+    from .runplan import RunPlan
     from .zygote import Zygote
 
 MIN_ESTIMATED = 0.95  # fraction of the epochs a completed run has estimates for

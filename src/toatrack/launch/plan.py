@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
 
 from .. import messages, security, transport
 from ..estimators import default_name
-from ..scenario import Scenario, load_scenario
+from ..scenario import load_scenario
 from ..services import topology
 from .base import LaunchError, default_run_id, port_in_use
+from .runplan import RunPlan
 
 START_MODES = ("parallel", "staged", "zygote")
 # the start-up deadline when none is given: a base plus a share per process, times the
@@ -36,34 +35,6 @@ def default_start_timeout(processes: int, load: float | None = None,
     cpus = cpus or os.cpu_count() or 1
     factor = min(max(1.0, load / cpus), LOAD_FACTOR_MAX)
     return round((START_BASE_S + START_PER_PROCESS_S * processes) * factor)
-
-
-@dataclass
-class RunPlan:
-    """What a run is made of, decided before any process starts."""
-
-    t_created: float
-    scenario_arg: str
-    overrides: list[str]
-    sc: Scenario
-    run_id: str
-    out: Path
-    run_dir: Path
-    port: int
-    router: str
-    secure_mode: str | None
-    speed: float
-    epochs: int
-    estimator: str
-    start_mode: str
-    table: list[topology.Node]
-    procs: list[topology.Process]
-    argv: dict[str, list[str]]  # process name -> its flags
-    anchors_per_process: int
-    start_timeout: float
-    secure_dir: Path | None
-    secure_s: float  # time spent making the key material
-    log_file: TextIO  # launch.log, open
 
 
 def make_plan(scenario: str = "example1", *, run_id: str | None = None,
