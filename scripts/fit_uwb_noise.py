@@ -1,13 +1,15 @@
 """Refit the `uwb` noise model from a local copy of the UTIL static (identification) tests.
 
     python scripts/fit_uwb_noise.py PATH [--out uwb_noise.toml] [--json fit.json]
+                                    [--bootstrap N [--seed S]]
 
 UTIL: W. Zhao, A. Goudar, X. Qiao, A. P. Schoellig, "UTIL: An Ultra-wideband
 Time-difference-of-arrival Indoor Localization Dataset", IJRR 43(10):1443-1456, 2024
 (https://utiasdsl.github.io/util-uwb-dataset/, release dataset-v1.0, dataset.7z). The data
 states no licence: use a local copy, commit only the fitted numbers with the citation.
 
-Input (PATH is the dataset's `identification-dataset` folder or any folder above it; each
+Input (PATH is the dataset's `identification-dataset` folder, or `dataset/static-dataset/`
+as extracted from the repository's commit 1342e5d7, or any folder above it; each
 test is one folder holding one `*_data.csv` and one `*_pose.txt`):
 
     los/distTest/distT{N}/            LOS, anchor 1 moved 0.5 .. 6.5 m (anchor 2, tag fixed)
@@ -45,6 +47,9 @@ magnitudes. Stale: fraction of repeated samples.
 Output: a report on stdout, the `[noise.uwb]` TOML table in --out (validated by loading it
 into toatrack.noise_models.UwbNoise), optionally everything as JSON. A test folder that
 cannot be read is skipped with a warning and counted; no LOS test at all is an error.
+--bootstrap N adds, per fitted number, its spread over N resamples of whole test folders
+(with replacement, within LOS / LOS reference / anAn / each anTag material): a report table
+and `bootstrap` in the JSON. It refits N times (about a fit's time each).
 """
 
 from __future__ import annotations
@@ -538,6 +543,75 @@ def report(f: dict) -> str:
     return "\n".join(rows)
 
 
+def _params(f: dict) -> dict[str, float]:
+    """The numbers the bootstrap tracks: the `[noise.uwb]` table's, flattened
+    (materials as `materials.<name>.<field>`), and the TDOA-level LOS figures."""
+    tab = uwb_table(f)
+    out = {k: float(v) for k, v in tab.items() if k not in ("jitter", "materials")}
+    for m in tab["materials"]:
+        out.update({f"materials.{m['name']}.{k}": float(v) for k, v in m.items()
+                    if k not in ("name", "weight")})
+    lt = f["los_tdoa"]
+    out.update({"tdoa.gaussian_std": lt["gaussian_std"], "tdoa.bias_std": lt["bias_std"],
+                "tdoa.student_t_dof": lt["student_t"]["dof"],
+                "tdoa.student_t_scale": lt["student_t"]["scale"],
+                "tdoa.excess_kurtosis": lt["excess_kurtosis"],
+                "constant_minus_proportional":
+                    f["distance_dependence"]["constant_minus_proportional"]})
+    for fam, v in f["link"]["jitter_std_by_family"].items():
+        out[f"link.jitter_std.{fam}"] = float(v)
+    return out
+
+
+def bootstrap(tests: list[StaticTest], n: int, seed: int = 0, warn=print,
+              **kw) -> dict:
+    """Cluster bootstrap: resample whole test folders with replacement within each group
+    (LOS, LOS reference, anAn, and anTag per material), refit, and give every number of
+    `_params` its std and 2.5/97.5 % percentiles over the resamples (samples inside a test
+    are correlated and the bias is one value per test, so tests are the unit). A material
+    missing from a resample (e.g. no test above the blocked threshold) counts as absent."""
+    rng = np.random.default_rng(seed)
+    groups: dict[tuple[str, str], list[StaticTest]] = {}
+    for t in tests:
+        groups.setdefault((t.kind, t.material if t.kind == "antag" else ""), []).append(t)
+    draws: dict[str, list[float]] = {}
+    families: dict[str, int] = {}
+    for b in range(n):
+        sample = [g[i] for g in groups.values() for i in rng.integers(0, len(g), len(g))]
+        try:
+            fb = fit(sample, **kw)
+        except (ValueError, FloatingPointError) as exc:
+            warn(f"warning: bootstrap resample {b} failed: {exc}", file=sys.stderr)
+            continue
+        if (b + 1) % 10 == 0:
+            warn(f"bootstrap: {b + 1} of {n} resamples", file=sys.stderr)
+        families[fb["link"]["family"]] = families.get(fb["link"]["family"], 0) + 1
+        for k, v in _params(fb).items():
+            draws.setdefault(k, []).append(v)
+    stats_ = {}
+    for k, v in draws.items():
+        a = np.array(v)
+        stats_[k] = {"n": int(a.size), "std": float(a.std(ddof=1)) if a.size > 1 else math.nan,
+                     "p2.5": float(np.percentile(a, 2.5)),
+                     "p97.5": float(np.percentile(a, 97.5))}
+    return {"resamples": n, "seed": seed, "family_counts": families, "params": stats_}
+
+
+def bootstrap_report(f: dict, bs: dict) -> str:
+    rows = [f"bootstrap over test folders: {bs['resamples']} resamples (seed {bs['seed']}); "
+            f"link family chosen {bs['family_counts']}",
+            f"  {'parameter':40s} {'fit':>10s} {'boot std':>10s} {'2.5 %':>10s} "
+            f"{'97.5 %':>10s}  n"]
+    for k, v in _params(f).items():
+        s = bs["params"].get(k)
+        if s is None:
+            rows.append(f"  {k:40s} {v:10.4g} {'-':>10s}")
+            continue
+        rows.append(f"  {k:40s} {v:10.4g} {s['std']:10.3g} {s['p2.5']:10.4g} "
+                    f"{s['p97.5']:10.4g}  {s['n']}")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("path", type=Path, help="the identification-dataset folder (or above)")
@@ -546,6 +620,9 @@ def main(argv=None) -> int:
     ap.add_argument("--glitch-threshold", type=float, default=5.0)
     ap.add_argument("--reflection-threshold", type=float, default=1.5)
     ap.add_argument("--blocked-threshold", type=float, default=2.0)
+    ap.add_argument("--bootstrap", type=int, default=0, metavar="N",
+                    help="N cluster-bootstrap resamples of the test folders (0: none)")
+    ap.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
     args = ap.parse_args(argv)
     if not args.path.is_dir():
         print(f"error: {args.path} is not a folder", file=sys.stderr)
@@ -559,6 +636,11 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     f["skipped"] = skipped
+    if args.bootstrap > 0:
+        f["bootstrap"] = bootstrap(tests, args.bootstrap, args.seed,
+                                   glitch_threshold=args.glitch_threshold,
+                                   reflection_threshold=args.reflection_threshold,
+                                   blocked_threshold=args.blocked_threshold)
     tab = uwb_table(f)
     text = to_toml(tab, f)
     from toatrack.noise_models import parse_uwb_table
@@ -567,6 +649,8 @@ def main(argv=None) -> int:
     if args.json:
         args.json.write_text(json.dumps(f, indent=1, default=float))
     print(report(f))
+    if args.bootstrap > 0:
+        print(bootstrap_report(f, f["bootstrap"]))
     print(f"skipped {len(skipped)} test folders; wrote {args.out}")
     return 0
 

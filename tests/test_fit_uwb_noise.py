@@ -221,3 +221,21 @@ def test_the_paper_density_is_pcrbs():
     # its TDOA spread for the UTIL distance test (d2 = 3.2 m, d1 = 0.5 .. 6.5 m)
     stds = [fit_uwb_noise.paper_tdoa_std(d1, 3.2, 0.158, 0.1) for d1 in (0.5, 6.5)]
     assert stds == pytest.approx([0.340, 0.706], abs=0.002)
+
+
+@pytest.mark.slow
+def test_bootstrap_resamples_whole_tests_within_their_groups(dataset):
+    root, truth = dataset
+    tests, _ = fit_uwb_noise.load_tests(root, warn=lambda *a, **k: None)
+    bs = fit_uwb_noise.bootstrap(tests, 4, seed=3, warn=lambda *a, **k: None)
+    assert bs["resamples"] == 4 and sum(bs["family_counts"].values()) == 4
+    p = bs["params"]
+    # every material keeps its tests in every resample (resampled within the material)
+    assert all(p[f"materials.{m}.extra_max"]["n"] == 4 for m in MATERIALS)
+    # the bias spread is one value per test: 25 tests, its standard error ~ 0.057/sqrt(48)
+    assert 0.0 < p["bias_std"]["std"] < 0.03
+    assert p["bias_std"]["p2.5"] <= p["bias_std"]["p97.5"]
+    # a material drawn from 4 tests resamples to its own extremes: within [min, max] of truth
+    lo, hi = min(truth["extras"]["wooden-shelf"]), max(truth["extras"]["wooden-shelf"])
+    s = p["materials.wooden-shelf.extra_max"]
+    assert lo - 0.012 <= s["p2.5"] <= s["p97.5"] <= hi + 0.012
