@@ -252,10 +252,10 @@ DEFAULT_MATERIALS: tuple[Material, ...] = (
     Material("cardboard", 1.0, 0.0, 0.0),
     Material("foam", 1.0, 0.0, 0.0),
     Material("plastic", 1.0, 0.0, 0.08),
-    Material("wooden-cabinet", 1.0, 0.0, 0.20),
+    Material("wooden-cabinet", 1.0, 0.0, 0.20, 0.042, 0.065),
     Material("wooden-shelf", 1.0, 0.04, 0.41),
     Material("metal", 1.0, 0.19, 0.59, 0.048, 0.125, 0.007, 3.6, 0.25),
-    Material("metal-blocked", 0.0, 3.95, 3.95, 0.048, 0.125),
+    Material("metal-blocked", 0.0, 3.95, 3.95, 0.081, 0.081),
 )
 
 
@@ -342,9 +342,9 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     jitter_std: Annotated[float, _meta(
         "per-link LOS jitter std (m): TDOA 0.050 / sqrt 2", gt=0.0)] = 0.0354
     jitter_dof: Annotated[float, _meta(
-        "student-t degrees of freedom per link (TDOA nu = 10 -> 7)", gt=2.0)] = 7.0
+        "student-t degrees of freedom per link (static-test refit 5.35 +- 0.38)", gt=2.0)] = 5.4
     mixture_tail_weight: Annotated[float, _meta(
-        "gaussian-mixture: weight of the wide component per link", ge=0.0, lt=1.0)] = 0.02
+        "gaussian-mixture: weight of the wide component per link", ge=0.0, lt=1.0)] = 0.036
     mixture_tail_ratio: Annotated[float, _meta(
         "gaussian-mixture: wide std / narrow std per link", ge=1.0)] = 3.0
     bias_std: Annotated[float, _meta(
@@ -364,7 +364,7 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         "fraction of a link's samples inside glitch runs (TDOA 3.8e-5 / 2)",
         ge=0.0, le=0.5)] = 1.9e-5
     glitch_max_run: Annotated[int, _meta(
-        "glitch runs last 1..glitch_max_run epochs, uniformly", ge=1, le=_BLOCK)] = 6
+        "glitch runs last 1..glitch_max_run epochs, uniformly", ge=1, le=_BLOCK)] = 2
     glitch_median: Annotated[float, _meta(
         "median glitch magnitude (m); the offset is -magnitude", gt=0.0)] = 51.4
     glitch_log_std: Annotated[float, _meta(
@@ -372,7 +372,7 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         ge=0.0)] = 1.0
     stale_probability: Annotated[float, _meta(
         "probability that a sample repeats the previous epoch's error", ge=0.0,
-        lt=1.0)] = 0.30
+        lt=1.0)] = 0.29
     stale_scope: Annotated[Literal["emission", "link"], _meta(
         "emission: all receivers of a stale emission repeat (the dataset's records); "
         "link: each link on its own")] = "emission"
