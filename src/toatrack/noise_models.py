@@ -299,10 +299,13 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                   + reflection jump (metal episodes) + glitch offset + scripted offsets
 
     Defaults are per-link numbers derived from issue 11's fit of the UTIL static tests
-    (IJRR 2024, see the module docstring). The raw data could not be re-read here (the
-    release archive is not in the repository snapshot), so these are the issue's numbers
-    mapped to links, checked for internal consistency; `scripts/fit_uwb_noise.py` refits
-    them from a local copy. TDOA -> link mapping (tdoa12 = d2 - d1, links independent):
+    (IJRR 2024, see the module docstring), mapped to links as below; on 2026-12-22 they
+    were refit from the tests themselves (`scripts/fit_uwb_noise.py DATA --bootstrap 60`,
+    docs/noise-models.md "Refit on the static tests") and the values that differed beyond
+    their bootstrap uncertainty changed: jitter_dof 7 -> 5.4 (the refit TDOA t has nu =
+    7.66, not 10), mixture_tail_weight 0.02 -> 0.036, glitch_max_run 6 -> 2,
+    stale_probability 0.30 -> 0.29, and two materials' jitter. The derivation below is
+    the first one's, with its numbers. TDOA -> link mapping (tdoa12 = d2 - d1, links independent):
       * jitter: TDOA variance is twice a link's: jitter_std = 0.050 / sqrt(2) = 0.0354 m.
         Excess kurtosis halves in a difference of two iid links, so a link's is twice the
         TDOA's: the TDOA Student-t nu = 10 (excess 6/(nu-4) = 1) becomes nu = 7 per link,
