@@ -32,6 +32,7 @@ import zenoh
 
 from ..scenario import Scenario, load_scenario
 from ..transport import RECORDER_EXIT_DEADLINE_S
+from .state import STORE_KEYS, adv_keys
 
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"
 PROJECT_IMAGE = "toatrack:latest"
@@ -70,13 +71,14 @@ class Role:
 
 ROLES: dict[str, Role] = {
     "router": Role(queries=(), relays=True),
-    # the recorder also keeps the run's recent state for services restarted mid-run
+    # the recorder also keeps the run's recent state that no publisher's cache outlives
     # (services/state.py): it answers gets on the keys of what it keeps
     "recorder": Role(subscribes=("**",), liveliness_subscribes=("health/**",),
-                     serves=("toa/**", "estimate/**", "cmd/**", "truth/mobile/*"),
-                     after=("router",)),
+                     serves=STORE_KEYS, after=("router",)),
+    # a restarted fusion fetches its last estimate and track state from the run's store,
+    # the samples and commands it missed from the publishers' caches (services/state.py)
     "fusion": Role(publishes=("estimate/**",), subscribes=("toa/**", "cmd/**"),
-                   queries=("health/**", "estimate/**", "cmd/**", "toa/**"),
+                   queries=("health/**", "estimate/**", "state/**", "cmd/**", "toa/**"),
                    liveliness_subscribes=("health/anchor/**",), after=("recorder",)),
     "navigator": Role(publishes=("cmd/**",), subscribes=("estimate/**",),
                       after=("fusion",)),
@@ -310,6 +312,20 @@ def stop_groups(table: list[Node]) -> list[list[Node]]:
     return [g for g in [producers, *[[s] for s in sinks], routers] if g]
 
 
+def _adv_grants(n: Node, keys) -> list[tuple[str, list[str]]]:
+    """What zenoh.ext's caches need (services/state.py), on the `@adv` keys of a node's
+    own data only: a publisher's cache queryable, its replies (samples on its own keys) and
+    its liveliness token; a subscriber's history queries and its watch of the publishers'
+    tokens on what it consumes (and what it queries, a restart's fetch)."""
+    mine = [adv_keys(k) for k in keys(n.publishes)]
+    wanted = [adv_keys(k) for k in keys([*n.subscribes, *n.queries])
+              if not k.endswith("/health/**")]
+    watched = [adv_keys(k) for k in keys(n.subscribes)]
+    return [("declare_queryable", mine), ("reply", [*keys(n.publishes), *mine]),
+            ("liveliness_token", mine), ("query", wanted),
+            ("declare_liveliness_subscriber", watched), ("liveliness_query", watched)]
+
+
 def observer_node() -> Node:
     """The observer's node (CN observer-0): in every policy, in no table."""
     return _node(OBSERVER, 0)
@@ -335,7 +351,7 @@ def access_policy(table: list[Node], run: str, *, peers: bool = False,
 
     rules = [{"id": "egress", "permission": "allow", "flows": ["egress"],
               "messages": list(ACL_MESSAGES),
-              "key_exprs": [f"{pre}/**"]}]
+              "key_exprs": [f"{pre}/**", adv_keys(f"{pre}/**")]}]
     subjects, policies = [], []
     members = [n for n in table if peers or not n.relays]
     if observer and not any(n.service == OBSERVER for n in members):
@@ -352,13 +368,15 @@ def access_policy(table: list[Node], run: str, *, peers: bool = False,
             grants += [("declare_queryable", keys([n.health_key, *n.serves])),
                        ("reply", keys([n.health_key, *n.serves])),
                        ("liveliness_token", keys([n.health_key, f"{n.health_key}/stopping"]))]
+        grants += [(f"{m}@adv", ks) for m, ks in _adv_grants(n, keys)]
         if n.relays:  # forwards what its own ingress let through
-            grants = [(m, [f"{pre}/**"]) for m in ACL_MESSAGES]
+            grants = [(m, [f"{pre}/**", adv_keys(f"{pre}/**")]) for m in ACL_MESSAGES]
         ids = []
         for message, ks in grants:
             if not ks:
                 continue
             rid = f"{n.common_name}:{message}"
+            message = message.removesuffix("@adv")
             rules.append({"id": rid, "permission": "allow", "flows": ["ingress"],
                           "messages": [message], "key_exprs": ks})
             ids.append(rid)
