@@ -15,6 +15,7 @@ import time
 
 from ... import messages, transport
 from .. import base_parser, check_secure, default_wait, load
+from ..state import DataPublishers
 from . import JITTERS, AnchorSensor, DelayModel, DelayQueue, delay_seed
 
 WAIT_S = 0.5  # longest wait in the release loop (a stop wakes it at once)
@@ -67,11 +68,14 @@ def main(argv: list[str] | None = None) -> int:
     for i in ids[1:]:
         check_secure(args, "anchor", str(i))
     queue = DelayQueue()  # every anchor's samples, released at their due time
+    pubs: dict[str, DataPublishers] = {}  # per anchor: its data publishers (zenoh.ext cache)
     with contextlib.ExitStack() as stack:
         anchors = []
         for i in ids:
             svc = stack.enter_context(transport.Service("anchor", i, args))
             anchors.append(start_anchor(svc, sc, args, i, queue))
+            pubs[svc.ident] = DataPublishers(svc.session, messages.ENCODINGS[messages.TOA],
+                                             transport.RELIABLE_CC)
         for svc, _sensor, _state, _sub in anchors:
             svc.wait_for(transport.wait_list(args.wait_for,
                                              default_wait(sc, "anchor", svc.ident)),
@@ -84,14 +88,14 @@ def main(argv: list[str] | None = None) -> int:
             # blocks until a sample is due, a new one comes or a stop wakes it (no polling)
             for svc, toa, state in queue.pop_due(WAIT_S):
                 toa.sent = time.time()
-                svc.session.put(svc.keys.toa(toa.receiver, toa.emitter), messages.encode(toa),
-                                encoding=messages.ENCODINGS[messages.TOA],
-                                congestion_control=transport.RELIABLE_CC)
+                pubs[svc.ident].put(svc.keys.toa(toa.receiver, toa.emitter),
+                                    messages.encode(toa))
                 state["published"] += 1
                 state["last_epoch"] = max(state["last_epoch"], toa.epoch)
         for a in anchors:
             a[0].stop.set()
             a[3].undeclare()
+            pubs[a[0].ident].undeclare()
     return 0
 
 

@@ -14,7 +14,7 @@ from ... import messages, transport
 from ...estimators import default_name, for_scenario, names
 from ...model import STATUS_OK
 from .. import base_parser, default_wait, load
-from ..state import fetch
+from ..state import data_publisher, fetch
 from . import EpochAssembler, FusionCore
 
 IDLE_S = 0.5  # longest wait of the main loop with nothing pending (samples wake it)
@@ -45,9 +45,9 @@ def main(argv: list[str] | None = None) -> int:
         FusionCore.warm_up(sc, args.estimator)
         lock = threading.Lock()
         wake = threading.Event()
-        pub = svc.session.declare_publisher(svc.keys.estimate(),
-                                             encoding=messages.ENCODINGS[messages.ESTIMATE],
-                                             congestion_control=transport.RELIABLE_CC)
+        # a data publisher with a cache (services/state.py: zenoh.ext)
+        pub = data_publisher(svc.session, svc.keys.estimate(),
+                             messages.ENCODINGS[messages.ESTIMATE], transport.RELIABLE_CC)
         state = {"estimated": 0, "degraded": 0, "predicted": 0, "last_epoch": -1,
                  "anchors": [], "late": 0, "estimator": args.estimator,
                  "deadline_ms": deadline * 1e3}

@@ -9,7 +9,7 @@ import time
 from ... import messages, transport
 from ...model import TARGET_ID
 from .. import base_parser, default_wait, load
-from ..state import fetch
+from ..state import data_publisher, fetch
 from . import MobileNode
 
 WAIT_S = 0.5  # the main thread only waits for the stop
@@ -28,12 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     with transport.Service("mobile", index, args) as svc:
         node = MobileNode(sc, index, svc.run, seed=args.seed)
         node.model.toa(0, node.id, TARGET_ID, node.vehicle.position, node.vehicle.position, 0.0)
-        pub_truth = svc.session.declare_publisher(svc.keys.truth(node.id),
-                                                   encoding=messages.ENCODINGS[messages.EMISSION],
-                                                  congestion_control=transport.RELIABLE_CC)
-        pub_phi = svc.session.declare_publisher(svc.keys.toa(node.id, TARGET_ID),
-                                                 encoding=messages.ENCODINGS[messages.TOA],
-                                                congestion_control=transport.RELIABLE_CC)
+        # data publishers with a cache (services/state.py: zenoh.ext)
+        pub_truth = data_publisher(svc.session, svc.keys.truth(node.id),
+                                   messages.ENCODINGS[messages.EMISSION], transport.RELIABLE_CC)
+        pub_phi = data_publisher(svc.session, svc.keys.toa(node.id, TARGET_ID),
+                                 messages.ENCODINGS[messages.TOA], transport.RELIABLE_CC)
         state = {"epoch": -1, "position": node.vehicle.position.tolist(), "held": 0}
         started = threading.Event()  # set once ready (a restart resumes its state first)
 

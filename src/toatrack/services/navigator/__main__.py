@@ -8,6 +8,7 @@ import sys
 from ... import messages, transport
 from ...scenario import NAV_LAWS
 from .. import base_parser, default_wait, load
+from ..state import data_publisher
 from . import NavigatorCore
 
 
@@ -27,9 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     with transport.Service("navigator", args.id, args) as svc:
         core = NavigatorCore(sc, svc.run)
         inbox: queue.Queue = queue.Queue()
-        pubs = {k: svc.session.declare_publisher(svc.keys.cmd(k),
-                                                 encoding=messages.ENCODINGS[messages.COMMAND],
-                                                 congestion_control=transport.RELIABLE_CC)
+        # data publishers with a cache (services/state.py: zenoh.ext)
+        pubs = {k: data_publisher(svc.session, svc.keys.cmd(k),
+                                  messages.ENCODINGS[messages.COMMAND], transport.RELIABLE_CC)
                 for k in sc.mobile_ids}
         state = {"last_epoch": -1, "commands": 0}
         def on_estimate(m: messages.EstimateMsg, _s) -> None:

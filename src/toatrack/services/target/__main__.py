@@ -14,6 +14,7 @@ import time
 from ... import messages, transport
 from ...model import TARGET_ID
 from .. import base_parser, default_wait, load
+from ..state import data_publisher
 from . import TargetEmitter
 
 
@@ -33,9 +34,13 @@ def main(argv: list[str] | None = None) -> int:
     epochs = sc.epochs if args.epochs is None else args.epochs
     with transport.Service("target", args.id, args) as svc:
         emitter = TargetEmitter(sc, svc.run, seed=args.seed)
-        pub = svc.session.declare_publisher(svc.keys.truth(emitter.emission(0).emitter),
-                                             encoding=messages.ENCODINGS[messages.EMISSION],
-                                             congestion_control=transport.RELIABLE_CC)
+        key = svc.keys.truth(emitter.emission(0).emitter)
+        pub = svc.session.declare_publisher(key, encoding=messages.ENCODINGS[messages.EMISSION],
+                                            congestion_control=transport.RELIABLE_CC)
+        # the emissions go out with a cache (services/state.py: zenoh.ext); `pub` above only
+        # tells when the run's subscribers match
+        data = data_publisher(svc.session, key, messages.ENCODINGS[messages.EMISSION],
+                              transport.RELIABLE_CC)
         state = {"epoch": -1, "epochs": epochs}
         if not svc.wait_for(transport.wait_list(args.wait_for, default_wait(sc, "target", args.id)),
                             args.wait_timeout):
@@ -64,13 +69,14 @@ def main(argv: list[str] | None = None) -> int:
         for j in range(epochs):
             if not clock.sleep_until(j, svc.stop):
                 break
-            pub.put(messages.encode(emitter.emission(j)))
+            data.put(messages.encode(emitter.emission(j)))
             state["epoch"] = j
         else:
             done = True
             state["state"] = "done"
             svc.log.info("all %d epochs emitted", epochs)
             svc.running(linger)
+        data.undeclare()
         pub.undeclare()
     return 0 if done else 1
 
