@@ -5,7 +5,8 @@ Callbacks only enqueue (a bounded inbox, counted when full; a flood on one key i
 per-key rate limits first); the main thread logs (RecorderCore), so the .rrd is closed
 (complete) from one place after a normal end, SIGTERM or Ctrl-C. It goes ready before it
 imports Rerun (its inbox takes the run's messages meanwhile). A restarted recorder
-continues the recording in a new segment file. A full disk or another write error ends it
+continues the recording in a new segment file, and takes the epochs it was down for from
+the publishers' caches (zenoh.ext history). A full disk or another write error ends it
 with one line and exit status 74 (the runner does not restart it). The callbacks also keep
 the run's recent state (services/state.py), served to services restarted mid-run (a
 mobile's last position, fusion's track and missed samples). The run's length comes from
@@ -25,12 +26,13 @@ import zenoh
 from ... import messages, transport
 from ...recording.viewer import DEFAULT_VIEWER_PORT, viewer_url_arg
 from .. import base_parser, load
-from ..state import RecentStore, served_keys
+from ..state import RecentStore, history_subscriber, served_keys
 from .core import INBOX_SIZE, RecorderCore
 from .limits import PER_EPOCH, KeyRates
 from .storage import EXIT_STORAGE, RESERVE_BYTES, StorageError
 
 POLL_S = 0.5  # health of fusion and the target, and the segment's state into the file
+DRAIN_S = 0.25  # the longest a loop round spends on the inbox (a burst waits its turn)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
                        "connect": args.viewer_url})
         core.rates = KeyRates.per_epoch(epoch_wall_s, args.rate_limit)
         svc.on_stop.append(lambda: setattr(core, "stopping_all", True))
+        # started mid-run (a restart): the epoch window starts at the run's epoch before the
+        # first message is offered (it would refuse them as far ahead of epoch 0)
+        core.summary.latest = max(core.summary.latest, svc.run_epoch(timeout=1.0))
         subs = _declare(svc, core, sc.dimension)
         try:
             core.open()  # Rerun, after going ready: the inbox holds what arrives meanwhile
@@ -124,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
     """The subscribers, the store's queryables and the health reply: the recorder is ready."""
-    store = RecentStore()  # the run's recent state, for services restarted mid-run
+    # the run's recent state no publisher's cache outlives, for services restarted mid-run
+    store = RecentStore(prefix=svc.keys.prefix)
 
     def on_msg(msg: messages.Message, sample: zenoh.Sample) -> None:
         core.offer(msg)  # raises for an epoch out of the window: counted by receive
@@ -140,7 +146,11 @@ def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
         core.offer_liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
     received = rate_limited(transport.receive(svc, "*", dim, on_msg), core.rates, svc.counters)
-    subs: list = [svc.session.declare_subscriber(svc.keys.all(), received),
+    # with the publishers' history: a restarted recorder takes the epochs it was down for
+    # (what an earlier segment holds is left out: RecorderCore.handle), a stalled one the
+    # samples it missed (services/state.py)
+    subs: list = [history_subscriber(svc.session, svc.keys.all(), received,
+                                     max_age_s=core.history_age()),
                   svc.session.liveliness().declare_subscriber(svc.keys.health_all(), on_alive,
                                                               history=True)]
     subs += [svc.session.declare_queryable(k, on_state_query) for k in served_keys(svc.keys)]
@@ -165,14 +175,14 @@ def _undeclare(subs: list) -> None:
 
 
 def _run(svc: transport.Service, core: RecorderCore, subs: list, png: bool) -> int:
-    core.start(svc.run_epoch())  # started mid-run: from there
+    core.start(svc.run_epoch(timeout=1.0))  # started mid-run: from there
     malformed_seen: dict[str, int] = {}
     next_poll = time.time() + POLL_S
     reason = "error"
     fault: StorageError | None = None
     try:
         while svc.running():
-            core.drain(timeout=0.05)
+            core.drain(timeout=0.05, budget_s=DRAIN_S)
             core.loop_tick()
             if time.time() >= next_poll:
                 core.note_malformed(malformed_seen)

@@ -153,6 +153,20 @@ class RecorderCore:
                 out.append({"path": st.path, "repaired": False, "error": str(exc)[:200]})
         return out
 
+    def history_age(self, margin_s: float = 3.0) -> float | None:
+        """How far back a restarted recorder asks the publishers' caches: since its
+        predecessor last wrote (its segment's mtime) and a margin; None (all they keep) for
+        the first one (started late, by hand, say)."""
+        if self.state.index == 0:
+            return None
+        from ...recording.files import segment_path
+
+        try:
+            last = segment_path(self.first, self.state.index - 1).stat().st_mtime
+        except OSError:
+            return None
+        return max(0.0, time.time() - last) + margin_s
+
     @property
     def recording(self) -> RunRecording:
         if self.rec is None:
@@ -164,7 +178,10 @@ class RecorderCore:
         return [*self.previous, self.state]
 
     def start(self, run_epoch: int) -> None:
-        """The recorder is up: the run's epoch now (the target's, -1 before it emits)."""
+        """The recorder is up: the run's epoch now (the target's, -1 before it emits or
+        when it did not answer: a restart then takes the earlier segments' last epoch)."""
+        if run_epoch < 0 and self.state.index > 0:
+            run_epoch = self.summary.latest
         self.state.start_epoch = int(run_epoch)
         self.summary.latest = max(self.summary.latest, int(run_epoch))
         if self.state.index > 0:
@@ -205,14 +222,20 @@ class RecorderCore:
             self.log.warning("recorder inbox full (%d): dropping messages, counted in "
                              "summary.json recording.dropped", self.inbox.maxsize)
 
-    def drain(self, timeout: float = 0.0) -> int:
-        """Handle what is queued (waiting up to `timeout` for the first item); the count."""
+    def drain(self, timeout: float = 0.0, budget_s: float | None = None) -> int:
+        """Handle what is queued (waiting up to `timeout` for the first item), for at most
+        `budget_s` seconds (None: until it is empty; the main loop bounds it, so that a
+        burst, a restart's history say, does not keep it from its health polls); the
+        count."""
         n = 0
+        end = None if budget_s is None else time.monotonic() + budget_s
         try:
             item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
             while True:
                 self.handle_item(item)
                 n += 1
+                if end is not None and not n % 64 and time.monotonic() > end:
+                    break
                 item = self.inbox.get_nowait()
         except queue.Empty:
             pass

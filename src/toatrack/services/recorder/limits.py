@@ -6,7 +6,7 @@ flood its own keys (a faulty or compromised anchor: issue 15 measured 5,000 Toa/
 recorder would decode, keep and write every one, and the run would lose its CPU. A token
 bucket per key lets `per_epoch` messages per epoch through, with a burst of `burst` (a
 restarted fusion re-publishes up to a window of estimates at once, a restarted recorder
-receives a window of history per key); what exceeds it is dropped before it is decoded,
+receives a publisher's cache per key); what exceeds it is dropped before it is decoded,
 counted per key (summary.json `recording.rate_limited`) and under the reason
 "rate-limited" of its kind.
 """
@@ -19,7 +19,9 @@ import time
 from ... import messages
 
 PER_EPOCH = 3.0  # messages per key and epoch let through (the normal rate is 1)
-BURST = 2 * messages.EPOCH_WINDOW
+# a restarted recorder receives a publisher's whole cache per key at once (state.py's
+# CACHE_DEPTH, four epoch windows) and live epochs meanwhile
+BURST = 5 * messages.EPOCH_WINDOW
 MAX_KEYS = 4096  # distinct keys tracked; further ones share one bucket
 OVERFLOW = "(other keys)"
 
