@@ -327,3 +327,31 @@ def test_summarize_cli_rebuilds_and_says_why_incomplete(sc, trace_and_messages, 
     assert main(["summarize", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("toatrack summarize: ") and err.count("\n") == 1, err
+
+
+def test_handoff_decodes_off_the_callers_thread_in_order_and_counts_what_does_not_fit():
+    import threading as _threading
+
+    from toatrack.services.recorder.limits import Handoff
+
+    gate = _threading.Event()
+    seen: list[tuple[int, str]] = []
+    full: list[int] = []
+
+    def slow(sample: int) -> None:
+        gate.wait(5.0)
+        seen.append((sample, _threading.current_thread().name))
+
+    h = Handoff(slow, maxsize=3, on_full=full.append)
+    for i in range(6):  # the first is taken at once, three wait, two do not fit
+        h(i)
+        if i == 0:
+            for _ in range(100):
+                if h.pending() == 0:
+                    break
+                _threading.Event().wait(0.01)
+    assert full == [4, 5] and h.pending() == 3
+    gate.set()
+    h.close()
+    assert [s for s, _ in seen] == [0, 1, 2, 3]
+    assert {name for _, name in seen} == {"recorder-decode"}

@@ -12,7 +12,7 @@ import time
 import pytest
 
 from toatrack.plots import RUN_FIGURE_DPI, RUN_FIGURE_SIZE
-from toatrack.recording import segments, verify
+from toatrack.recording import read_entities, segments, verify
 from toatrack.services.recorder.rebuild import summarize_recording
 
 from .conftest import log_of
@@ -51,6 +51,11 @@ def test_recorder_stalled_then_killed_and_restarted(make_runner):
                     estimator="wmma", anchor_args=["--jitter", "none"])
     assert r.start(), log_of(r)
     wait_epoch(r, 6)
+    # the recorder goes ready before it opens the recording: a stall is its main loop's
+    end = time.time() + 60
+    while time.time() < end and not (r._query("recorder") or {}).get("looping"):
+        time.sleep(0.1)
+    assert (r._query("recorder") or {}).get("looping"), log_of(r)
     rec = r.children["recorder"].proc
     os.killpg(rec.pid, signal.SIGSTOP)  # longer than the 3 s lease
     time.sleep(5.0)
@@ -62,6 +67,7 @@ def test_recorder_stalled_then_killed_and_restarted(make_runner):
     killed_at = max(r.estimates)
     r.restart("recorder")
     assert r.wait_ready(["recorder"], 30), log_of(r)
+    back_at = max(r.estimates)
     assert max(r.estimates) < EPOCHS - 10, "the restart took the rest of the run"
     assert r.wait_done(), log_of(r)
     r.shutdown()
@@ -74,19 +80,27 @@ def test_recorder_stalled_then_killed_and_restarted(make_runner):
     assert rec_block["restarts"] == 1 and rec_block["stop"] == "end-of-run"
     assert [st["seconds"] >= 4.5 for st in rec_block["stalls"]] == [True], rec_block
     assert rec_block["stalls"][0]["after_epoch"] < stalled_after
-    # the epochs lost while it was down are named, with the reason; nothing silently lost
-    assert rec_block["epochs_missing"] > 0 and not rec_block["complete"]
-    assert "recorder-down" in rec_block["missing"], rec_block
+    # the restarted recorder took the epochs it was down for from the publishers' caches
+    # (zenoh.ext history), and recorded once what the first segment already held; what it
+    # could not recover is named, with the reason: nothing silently lost
+    assert rec_block["recovered"] > 0 and rec_block["duplicates"] > 0, rec_block
     assert set(rec_block["missing"]) <= {"recorder-down", "recorder-stalled",
                                          "recorder-killed"}, rec_block
-    assert rec_block["reason"].startswith(f"{rec_block['epochs_missing']} of {EPOCHS} epochs")
+    assert "recorder-down" not in rec_block["missing"], rec_block
+    if rec_block["epochs_missing"]:
+        assert rec_block["reason"].startswith(
+            f"{rec_block['epochs_missing']} of {EPOCHS} epochs"), rec_block
+    else:
+        assert rec_block["complete"], rec_block
     without = rec_block["without_estimate"]
     n_without = sum(int(b) - int(a) + 1 for a, _, b in (
         (x.partition("-")[0], 0, x.partition("-")[2] or x.partition("-")[0])
         for x in without.split(",") if x))
     assert s["epochs_estimated"] + rec_block["epochs_missing"] + n_without >= EPOCHS
-    assert killed_at < max(int(x) for x in rec_block["missing"]["recorder-down"]
-                           .replace("-", ",").split(","))
+    # every epoch of the ones it was down for is on disk (recovered, in the second segment)
+    on_disk = read_entities(run_dir).get("world/target/estimate", set())
+    assert set(range(killed_at, back_at + 1)) <= on_disk, sorted(
+        set(range(killed_at, back_at + 1)) - on_disk)
     assert png_size(run_dir / "summary.png") == PNG_SIZE
     rebuilt, _, _ = summarize_recording(run_dir)
     assert _comparable(rebuilt) == _comparable(s)

@@ -28,7 +28,7 @@ from ...recording.viewer import DEFAULT_VIEWER_PORT, viewer_url_arg
 from .. import base_parser, load
 from ..state import RecentStore, history_subscriber, served_keys
 from .core import INBOX_SIZE, RecorderCore
-from .limits import PER_EPOCH, KeyRates
+from .limits import PER_EPOCH, Handoff, KeyRates
 from .storage import EXIT_STORAGE, RESERVE_BYTES, StorageError
 
 POLL_S = 0.5  # health of fusion and the target, and the segment's state into the file
@@ -145,7 +145,10 @@ def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
     def on_alive(sample: zenoh.Sample) -> None:
         core.offer_liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-    received = rate_limited(transport.receive(svc, "*", dim, on_msg), core.rates, svc.counters)
+    # decoded off Zenoh's threads (limits.Handoff); the rate limits apply before queueing
+    handoff = Handoff(transport.receive(svc, "*", dim, on_msg), core.inbox.maxsize,
+                      lambda s: core.dropped_undecoded(str(s.key_expr)))
+    received = rate_limited(handoff, core.rates, svc.counters)
     # with the publishers' history: a restarted recorder takes the epochs it was down for
     # (what an earlier segment holds is left out: RecorderCore.handle), a stalled one the
     # samples it missed (services/state.py)
@@ -154,9 +157,11 @@ def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
                   svc.session.liveliness().declare_subscriber(svc.keys.health_all(), on_alive,
                                                               history=True)]
     subs += [svc.session.declare_queryable(k, on_state_query) for k in served_keys(svc.keys)]
+    subs.append(handoff)  # closed after the subscribers: what they queued is offered
     svc.ready(lambda: {"estimates": len(core.summary.estimates),
                        "last_estimate": max(core.summary.estimates, default=-1),
-                       "segment": core.state.index, "inbox": core.inbox.qsize(),
+                       "segment": core.state.index, "inbox": core.inbox.qsize() + handoff.pending(),
+                       "looping": core.looping,
                        "dropped": dict(core.state.dropped),
                        "rate_limited": sum(core.rates.snapshot().values()) if core.rates
                        else 0,
@@ -169,7 +174,10 @@ def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
 def _undeclare(subs: list) -> None:
     for sub in subs:
         try:
-            sub.undeclare()
+            if isinstance(sub, Handoff):
+                sub.close()
+            else:
+                sub.undeclare()
         except Exception:
             pass
 
@@ -199,6 +207,8 @@ def _run(svc: transport.Service, core: RecorderCore, subs: list, png: bool) -> i
         fault = err
     finally:
         _undeclare(subs)
+        if fault is None:
+            core.drain()  # what the decode thread offered after the last round
         summary = core.finish(reason, png=png, fault=fault)
     if fault is not None:
         return _fail(svc, fault, core)

@@ -168,6 +168,11 @@ class RecorderCore:
         return max(0.0, time.time() - last) + margin_s
 
     @property
+    def looping(self) -> bool:
+        """Whether the main loop has come round once (the recording open, stalls watched)."""
+        return self._last_loop is not None
+
+    @property
     def recording(self) -> RunRecording:
         if self.rec is None:
             raise RuntimeError("RecorderCore.open() first")
@@ -210,6 +215,10 @@ class RecorderCore:
         except queue.Full:
             self._dropped("health", -1)
             return False
+
+    def dropped_undecoded(self, key: str) -> None:
+        """A sample that did not fit the decode queue (limits.Handoff): an inbox drop."""
+        self._dropped(messages.kind_of_key(key), -1)
 
     def _dropped(self, kind: str, epoch: int) -> None:
         with self._drop_lock:

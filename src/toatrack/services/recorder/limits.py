@@ -13,8 +13,11 @@ counted per key (summary.json `recording.rate_limited`) and under the reason
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
+from collections.abc import Callable
+from typing import Any
 
 from ... import messages
 
@@ -73,3 +76,50 @@ class KeyRates:
     def snapshot(self) -> dict[str, int]:
         with self._lock:
             return dict(self.dropped)
+
+
+class Handoff:
+    """Takes samples off Zenoh's threads: the subscriber callback only queues the sample
+    (a bounded queue, `on_full` told of each one that does not fit) and one thread decodes,
+    validates and offers them (`cb`). A restarted recorder receives thousands of cached
+    samples at once; decoded on Zenoh's receiving thread they kept it from reading its link
+    for longer than the lease on a loaded host, and the router closed the session (the
+    live epochs meanwhile lost: measured 16 of 150 at load 16)."""
+
+    def __init__(self, cb: Callable[[Any], None], maxsize: int,
+                 on_full: Callable[[Any], None], name: str = "recorder-decode") -> None:
+        self.cb = cb
+        self.on_full = on_full
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, int(maxsize)))
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def __call__(self, sample: Any) -> None:
+        try:
+            self._q.put_nowait(sample)
+        except queue.Full:
+            self.on_full(sample)
+
+    def pending(self) -> int:
+        return self._q.qsize()
+
+    def _run(self) -> None:
+        while True:
+            sample = self._q.get()
+            if sample is None:
+                return
+            try:
+                self.cb(sample)
+            except Exception:  # the callback counts its own failures; never stop here
+                pass
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Decode what is queued, then stop (after the subscribers are undeclared)."""
+        while True:
+            try:
+                self._q.put(None, timeout=0.5)
+                break
+            except queue.Full:
+                if not self._thread.is_alive():
+                    return
+        self._thread.join(timeout)
