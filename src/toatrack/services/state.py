@@ -20,6 +20,11 @@ the epochs it did not record. Two things keep them:
     emissions (`truth/mobile/*`: where a restarted mobile's vehicle stands). It answers a
     Zenoh get on those keys, as a Zenoh storage does, from the callback threads.
 
+A restarted fusion resumes its predecessor's track state (`state/fusion/<target>`, else
+the last estimate) and estimates the epochs it missed, in order, from the TOAs since
+(`?since=<epoch>`); the same samples fill any gap of a running fusion (a stall, a cut
+link).
+
 `fetch` asks both and validates each reply like a published message. When nothing
 answers (a double fault), the service starts cold (fusion then gates its statuses until
 its track agrees with prior-free fixes). TOATRACK_ADVANCED=0 in the environment turns the
@@ -175,7 +180,8 @@ class RecentStore:
             return msg.emitter.startswith("mobile/")
         if self.prefix is not None:
             return _kept(key, self.prefix)
-        return msg.kind in (messages.TOA, messages.ESTIMATE, messages.COMMAND)
+        return msg.kind in (messages.TOA, messages.ESTIMATE, messages.COMMAND,
+                            messages.STATE)
 
     def keep(self, key: str, msg: messages.Message, payload: bytes,
              encoding: str | None = None) -> bool:
