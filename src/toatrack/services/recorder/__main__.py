@@ -15,11 +15,13 @@ the target (its health reply): --epochs only sets the default until the target a
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 import zenoh
 
@@ -83,8 +85,20 @@ def rate_limited(cb: Callable[[zenoh.Sample], None], rates: KeyRates | None,
     return callback
 
 
-def _fail(svc: transport.Service, err: StorageError, core: RecorderCore | None) -> int:
-    """The one line of a storage fault, and the exit status the runner does not restart."""
+class Fault(SystemExit):
+    """A storage fault's one line, logged once the session is closed (main). A SystemExit,
+    so that leaving the service's block with it is a planned stop (transport.Service)."""
+
+    def __init__(self, line: str) -> None:
+        super().__init__(EXIT_STORAGE)
+        self.line = line
+
+
+def _fail(svc: transport.Service, err: StorageError, core: RecorderCore | None) -> NoReturn:
+    """The one line of a storage fault (raised as Fault: main logs it after closing the
+    session, so that it is the recorder's last line, the one the runner reports; Zenoh
+    logs errors of its own while a session closes), and the exit status the runner does
+    not restart."""
     where = ""
     if core is not None and core.finished:
         last = core.last_recorded_epoch
@@ -92,11 +106,18 @@ def _fail(svc: transport.Service, err: StorageError, core: RecorderCore | None) 
                  else ": nothing recorded")
         where += ("; " + ", ".join(core.unwritten) + " not written" if core.unwritten
                   else "; summary.json written")
-    svc.log.error("recording stopped: %s%s", err.line(), where)
-    return EXIT_STORAGE
+    raise Fault(f"recording stopped: {err.line()}{where}")
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except Fault as fault:
+        logging.getLogger("toatrack.recorder").error("%s", fault.line)
+        return EXIT_STORAGE
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     sc = load(args)
     with transport.Service("recorder", args.id, args,
