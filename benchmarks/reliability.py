@@ -30,6 +30,8 @@ dead child per the node table's restart policy), and measures against the goal:
     python benchmarks/reliability.py startup-load --burners 12   # the same with 12 CPU
                                                 #   burners beside it: the default
                                                 #   start-up deadline holds
+    python benchmarks/reliability.py recorder-caches | full-disk | insider-flood | observer
+                                                #   ops' cases: benchmarks/reliability_ops.py
     python benchmarks/reliability.py all --repeats 2
 
 It measures whatever the checked-out code does (the services' restart behaviour, the
@@ -53,6 +55,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
+import reliability_ops as ops  # ops' cases (issue 15), beside this file
 import zenoh
 from util_reliability import (
     at_epoch,
@@ -76,7 +79,7 @@ from toatrack.model import TARGET_ID
 from toatrack.recording import read_entities
 
 CASES = ("anchor", "fusion", "mobile", "recorder", "router", "flood", "anchor-freeze",
-         "fusion-freeze", "future", "resume", "startup", "startup-load")
+         "fusion-freeze", "future", "resume", "startup", "startup-load", *ops.CASES)
 
 
 # --------------------------------------------------------------------------- cases
@@ -467,6 +470,12 @@ def variants(case: str, out: Path, args: argparse.Namespace) -> list[tuple[str, 
     if case.endswith("-freeze"):
         victim = {"anchor-freeze": "anchor-3", "fusion-freeze": "fusion"}[case]
         return [(case, lambda: case_freeze(out, victim, args.seconds))]
+    if case == "recorder-caches":  # ops: with the publishers' caches, and without
+        return [("recorder (zenoh.ext caches)", lambda: ops.case_recorder_caches(out, True)),
+                ("recorder (no caches)", lambda: ops.case_recorder_caches(out, False))]
+    if case in ops.CASES:
+        op = getattr(ops, f"case_{case.replace('-', '_')}")
+        return [(case, lambda: op(out))]
     fn = globals()[f"case_{case}"]
     return [(case, lambda: fn(out))]
 
