@@ -176,3 +176,31 @@ def test_tuned_q_is_interior_for_example1():
     other = load_scenario("example1", ["epochs=30"])
     tune_process_noise(other, grid=(0.01, 0.1), progress=lambda *a: calls.append(a))
     assert len(calls) == 2
+
+
+def test_tuning_is_cached_in_a_file_across_processes(tmp_path, monkeypatch):
+    """A fresh process (here: the in-process cache cleared) reads the search's result from
+    the user's cache directory instead of searching; a malformed file is searched anew and
+    rewritten; TOATRACK_CACHE=0 neither reads nor writes."""
+    from toatrack.estimators import kalman
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    sc = load_scenario("example1", ["epochs=20"])
+    grid = (0.01, 0.1)
+    calls: list = []
+
+    def search():
+        kalman._tune_cached.cache_clear()
+        return tune_process_noise(sc, grid=grid, progress=lambda *a: calls.append(a))
+
+    q, rows = search()
+    files = list((tmp_path / "toatrack" / "kalman-q").glob("*.json"))
+    assert len(calls) == 2 and len(files) == 1
+    assert search() == (q, rows) and len(calls) == 2  # from the file: no search
+    files[0].write_text("{not json")
+    assert search() == (q, rows) and len(calls) == 4  # searched again ...
+    assert search() == (q, rows) and len(calls) == 4  # ... and the file rewritten
+    monkeypatch.setenv("TOATRACK_CACHE", "0")
+    files[0].unlink()
+    search()
+    assert len(calls) == 6 and not files[0].exists()

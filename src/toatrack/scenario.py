@@ -313,9 +313,20 @@ class Scenario:
 
     def __init__(self, file: ScenarioFile, estimator: Any, source: str, raw: dict):
         self.file = file
-        self.estimator = estimator  # the [estimator] section (registry-built Struct)
+        self._estimator = estimator  # the [estimator] section; None: not resolved yet
         self.source = source
         self.raw = raw
+
+    @property
+    def estimator(self) -> Any:
+        """The [estimator] section (the registry-built Struct), resolved on first use: it
+        imports every registered estimator (scipy, Clarabel: ~1.8 CPU s), which a process
+        that runs none (an anchor, the target, the recorder) must not pay at start. Those
+        that run one (fusion, simulate, launch's plan) read it before they start, so a bad
+        [estimator] table is still refused before anything runs."""
+        if self._estimator is None:
+            self._estimator = _estimator_section(self.file, self.source)
+        return self._estimator
 
     # the file's fields, read-only
     @property
@@ -411,7 +422,7 @@ class Scenario:
         raw = copy.deepcopy(self.raw)
         for item in overrides:
             apply_override(raw, item)
-        return parse_scenario(raw, source=self.source)
+        return parse_scenario(raw, source=self.source, estimators=self._estimator is not None)
 
     def __repr__(self) -> str:
         return f"Scenario({self.name!r}, source={self.source!r})"
@@ -447,7 +458,10 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
     return Path(str(candidate))
 
 
-def load_scenario(name_or_path: str | Path, overrides: list[str] | None = None) -> Scenario:
+def load_scenario(name_or_path: str | Path, overrides: list[str] | None = None, *,
+                  estimators: bool = True) -> Scenario:
+    """The scenario from a file or a bundled name, `overrides` applied, validated (the
+    [estimator] table too unless `estimators` is False: see Scenario.estimator)."""
     path = resolve_scenario_path(name_or_path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -457,7 +471,7 @@ def load_scenario(name_or_path: str | Path, overrides: list[str] | None = None) 
         raise ScenarioError("file", f"cannot read: {exc}", str(path)) from exc
     for item in overrides or []:
         apply_override(raw, item)
-    return parse_scenario(raw, source=str(path))
+    return parse_scenario(raw, source=str(path), estimators=estimators)
 
 
 def apply_override(raw: dict, item: str) -> None:
@@ -494,16 +508,19 @@ def apply_override(raw: dict, item: str) -> None:
         raise ScenarioError(key, "cannot set a field here")
 
 
-def parse_scenario(raw: dict, source: str = "") -> Scenario:
-    """Validate a parsed TOML document (a dict) into a Scenario."""
+def parse_scenario(raw: dict, source: str = "", *, estimators: bool = True) -> Scenario:
+    """Validate a parsed TOML document (a dict) into a Scenario; `estimators` False
+    leaves the [estimator] table to its first use (Scenario.estimator)."""
     raw = copy.deepcopy(raw)
     if not isinstance(raw, dict):
         raise ScenarioError("scenario", "must be a table", source)
     _check_finite(raw, "", source)
     file = _convert(raw, ScenarioFile, "", source)
     _check_geometry(file, source)
-    estimator = _estimator_section(file, source)
-    return Scenario(file, estimator, source, raw)
+    sc = Scenario(file, None, source, raw)
+    if estimators:
+        sc.estimator  # noqa: B018 - resolved now: a bad [estimator] table is refused here
+    return sc
 
 
 # ------------------------------------------------------------------------------ checks

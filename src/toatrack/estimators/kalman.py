@@ -57,10 +57,15 @@ from the evaluation seeds, cached in-process).
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
+import logging
 import math
+import os
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Literal
 
 import msgspec
@@ -538,9 +543,47 @@ def filter_fixes(fixes: Sequence[TdoaFix], dim: int, dt: float, q: float,
     return out
 
 
+# bump when the search or what it depends on changes: older cache files are then ignored
+TUNING_CACHE_VERSION = 1
+ENV_CACHE = "TOATRACK_CACHE"  # "0": no cache file read or written (benchmarks, tests)
+_log = logging.getLogger("toatrack.kalman")
+
+
+def tuning_cache_path(keyed: _Keyed) -> Path | None:
+    """Where the search's result for this key is kept across processes: a file in the
+    user's cache directory ($XDG_CACHE_HOME or ~/.cache, toatrack/kalman-q/), named by a
+    digest of the key (the scenario's relevant fields, seeds, grid, cache version)."""
+    if os.environ.get(ENV_CACHE) == "0":
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    digest = hashlib.sha256(repr((TUNING_CACHE_VERSION, keyed.key)).encode()).hexdigest()
+    return Path(base) / "toatrack" / "kalman-q" / f"{digest[:32]}.json"
+
+
 @functools.lru_cache(maxsize=64)
 def _tune_cached(keyed: _Keyed) -> tuple[float, tuple[TuningRow, ...]]:
-    return _tune(keyed.sc, keyed.key[1], keyed.key[2], keyed.progress)
+    """The search, cached in-process and in a file (tuning_cache_path): a fresh fusion
+    or simulate process on a scenario searched before pays a file read, not ~3 CPU s.
+    An unreadable or malformed file is ignored (searched again and rewritten); a cache
+    that cannot be written is logged once and the result used as is."""
+    path = tuning_cache_path(keyed)
+    if path is not None:
+        try:
+            d = json.loads(path.read_text())
+            rows = tuple(TuningRow(float(q), float(r)) for q, r in d["rows"])
+            return float(d["q"]), rows
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    q, rows = _tune(keyed.sc, keyed.key[1], keyed.key[2], keyed.progress)
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"q": q, "rows": [[r.q, r.rmse] for r in rows]}))
+            tmp.replace(path)
+        except OSError as exc:
+            _log.warning("kalman tuning cache not written (%s): %s", path, exc)
+    return q, rows
 
 
 def _tune(sc, seeds: tuple[int, ...], grid: tuple[float, ...],

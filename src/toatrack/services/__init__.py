@@ -33,15 +33,16 @@ def base_parser(service: str, description: str, *, ident: bool = True) -> argpar
     return p
 
 
-def load(args: argparse.Namespace) -> Scenario:
+def load(args: argparse.Namespace, *, estimators: bool = False) -> Scenario:
     """Logging, the runner's parent-death watch (as early as possible), the --secure
     material, and the scenario; a bad scenario or missing key material ends the process
-    with one line on stderr and status 2."""
+    with one line on stderr and status 2. Only a service that runs an estimator (fusion)
+    asks for the [estimator] table (`estimators`): resolving it imports every estimator."""
     transport.adopt_parent()
     transport.setup_logging(args.log_level)
     check_secure(args)
     try:
-        return load_scenario(args.scenario, overrides=args.overrides)
+        return load_scenario(args.scenario, overrides=args.overrides, estimators=estimators)
     except ScenarioError as exc:
         print(f"toatrack {getattr(args, 'service', 'service')}: bad scenario: {exc}",
               file=sys.stderr)

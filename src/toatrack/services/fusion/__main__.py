@@ -78,7 +78,7 @@ def build_core(sc: Scenario, name: str, times: StartTimes | None = None) -> Fusi
 def main(argv: list[str] | None = None) -> int:
     times = StartTimes()
     args = build_parser().parse_args(argv)
-    sc = load(args)
+    sc = load(args, estimators=True)
     times.mark("scenario")
     wall = sc.epoch_interval / args.speed
     deadline = args.deadline_ms / 1e3 if args.deadline_ms is not None else 0.4 * wall
