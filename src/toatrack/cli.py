@@ -309,6 +309,10 @@ def cmd_simulate(args) -> int:
               "--rrd OUT", file=sys.stderr)
         return 2
     sc = _load(args)
+    if sc.file.targets:  # [[targets]]: the multi-target study (issue 18, toatrack.multi)
+        from .multi.report import cmd_simulate as simulate_multi
+
+        return simulate_multi(args, sc)
     estimators = _estimator_list(args.estimators)
     seed = sc.seed if args.seed is None else args.seed
     t0 = time.perf_counter()

@@ -1,0 +1,181 @@
+"""The tracker bank: one target bit for bit, association without ids, birth and death,
+labels, bad input; the static-fusion baseline."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from toatrack.estimators.registry import resolved
+from toatrack.model import EpochData, ToaSample
+from toatrack.multi.bank import TrackerBank
+from toatrack.multi.measurement import CLUTTER, MultiMeasurement
+from toatrack.multi.settings import bank_settings
+from toatrack.multi.simulator import score_multi, simulate_multi
+from toatrack.multi.world import MultiWorld
+from toatrack.scenario import ScenarioError, load_scenario
+from toatrack.simulator import simulate_run
+
+FAST = ["mobiles=[]", "estimator.kalman.process_noise=0.0046"]
+
+
+def _multi(*extra: str, epochs: int = 12):
+    return resolved(load_scenario("multi4", [*FAST, f"epochs={epochs}", *extra]), ["map"])
+
+
+def test_one_target_gives_the_single_target_tracker_bit_for_bit():
+    """The closed loop (tracker, navigator, mobile) of example1 through the bank equals the
+    single-target simulator's, every estimate and command."""
+    sc = resolved(load_scenario("example1", ["epochs=15",
+                                             "estimator.kalman.process_noise=0.01"]), ["map"])
+    a = simulate_run(sc, "map", seed=5)
+    b = simulate_multi(sc, seed=5)
+    assert len(b.estimates) == 15
+    for ea, mb, ca, cb in zip(a.estimates, b.estimates, a.commands, b.commands, strict=True):
+        (tb,) = mb.tracks
+        eb = tb.estimate
+        assert tb.track == 0 and tb.confirmed
+        assert np.array_equal(ea.position, eb.position)
+        assert np.array_equal(ea.velocity, eb.velocity)
+        assert np.array_equal(ea.position_cov, eb.position_cov)
+        assert all(np.array_equal(ea.mobiles[k], eb.mobiles[k]) for k in ea.mobiles)
+        assert (ea.status, ea.n_toa, ea.missing) == (eb.status, eb.n_toa, eb.missing)
+        assert {k: c.velocity.tolist() for k, c in ca.items()} == \
+            {k: c.velocity.tolist() for k, c in cb.items()}
+
+
+def _origins_right(sc, seed, settings=None, epochs=None):
+    """Share of the TOAs the bank associates to a track that come from that track's
+    majority origin, over epochs 2 ..; and the trace."""
+    world = MultiWorld(sc)
+    meas = MultiMeasurement.from_scenario(sc, world.tagged(), seed)
+    bank = TrackerBank(sc, settings, seed)
+    right = total = 0
+    confirmed = []
+    for j in range(sc.epochs if epochs is None else epochs):
+        t = world.epoch_time(j)
+        em = world.emitters(j)
+        te = {e: meas.base.emission_time(j, e, t) for e in em}
+        ep = meas.epoch(j, t, sc.anchor_positions(), em, te, world.emitting(j))
+        est = bank.step(ep.data, {}, None)
+        confirmed.append(len(est.confirmed))
+        if j < 2:
+            continue
+        reported = {t.track for t in est.confirmed}
+        for tr in bank.tracks:
+            if tr.id not in reported:
+                continue
+            # the samples its estimator saw, back to their origins
+            got = [ep.origins[i] for i, s in enumerate(ep.data.samples)
+                   if tr.estimate is not None and _in(s, tr, ep.data)]
+            if got:
+                top = max(set(got), key=got.count)
+                right += got.count(top)
+                total += len(got)
+    return right / max(total, 1), confirmed
+
+
+def _in(sample, tr, data):
+    # the track's filter saw this sample relabelled to its emitter: compare TOA and receiver
+    return (sample.receiver, sample.toa) in tr._seen
+
+
+@pytest.fixture(autouse=True)
+def _remember_rows(monkeypatch):
+    """Record the (receiver, TOA) pairs each track's estimator is handed."""
+    orig = TrackerBank._update
+
+    def update(self, tr, data, picked, mobile_rows, controls, expected):
+        tr._seen = {(data.samples[i].receiver, data.samples[i].toa) for i, _ in picked}
+        return orig(self, tr, data, picked, mobile_rows, controls, expected)
+
+    monkeypatch.setattr(TrackerBank, "_update", update)
+
+
+@pytest.mark.parametrize("associator", ["gnn", "jpda"])
+def test_association_without_ids_finds_each_emitter_and_its_toas(associator):
+    """Four anonymous emitters, Pd 0.95, 1-2 false TOAs per anchor: from epoch 1 on four
+    confirmed tracks, and nearly every TOA a track takes is its emitter's."""
+    sc = _multi()
+    share, confirmed = _origins_right(sc, 11, bank_settings(sc, associator=associator))
+    assert share >= 0.85  # measured ~0.9 (wrong ones: TOAs within the noise of the true one)
+    assert confirmed[2:] == [4] * (sc.epochs - 2)
+
+
+def test_clean_scene_is_tracked_exactly():
+    """Nearly noise-free, every TOA heard, none false: four tracks from epoch 0 within a few
+    centimetres. (A track may still take another emitter's TOA where two TOAs at an anchor
+    coincide within the noise: 2 % of them here, harmless by construction.)"""
+    sc = _multi("multi.detection.probability=1.0", "multi.detection.false_toas=[0, 0]",
+                "noise.multipath_db=40", "noise.sensing_db=40")
+    share, confirmed = _origins_right(sc, 2)
+    assert share >= 0.95 and confirmed == [4] * sc.epochs
+    s = score_multi(simulate_multi(sc, seed=2), sc.multi.gospa_cutoff, 0.5)
+    assert s.gospa.max() < 0.5 and s.cardinality_error.sum() == 0
+
+
+def test_birth_and_death():
+    """A target that appears at epoch 4 gets a confirmed track within two epochs; one that
+    stops emitting after epoch 5 is no longer reported three epochs later (existence
+    0.98, 0.70, 0.10 after 1, 2, 3 silent epochs at silence = 0.05); nothing else."""
+    sc = _multi("targets.1.first_epoch=4", "targets.3.last_epoch=5", epochs=14)
+    tr = simulate_multi(sc, seed=4)
+    n = [len(e.confirmed) for e in tr.estimates]
+    alive = [len(t) for t in tr.truth]
+    assert alive == [3] * 4 + [4] * 2 + [3] * 8
+    assert n[1:4] == [3] * 3  # targets 0, 2, 3
+    assert n[5] == 4  # target 1 in by epoch 5
+    assert n[9:] == [3] * 5  # target 3 out by epoch 9
+    s = score_multi(tr, sc.multi.gospa_cutoff, 0.5)
+    assert s.false.sum() <= 2 and s.swaps == 0
+
+
+def test_with_ids_the_tracks_are_the_targets():
+    sc = _multi(*[f"targets.{k}.tagged=true" for k in range(4)])
+    tr = simulate_multi(sc, seed=1, epochs=6)
+    for est in tr.estimates:
+        assert sorted(t.track for t in est.confirmed) == [0, 1, 2, 3]
+        assert est.counts["births"] == 0 or est.epoch == 0
+    # TOAs without an id (the false ones) are dropped when every target is tagged
+    assert all(e.counts["birth_tuples"] == 0 for e in tr.estimates)
+
+
+def test_bad_input_is_dropped_not_raised():
+    sc = _multi()
+    bank = TrackerBank(sc)
+    a = sc.anchor_positions()
+    samples = [ToaSample("anchor/0", "target/x", 1.0, a["anchor/0"]),
+               ToaSample("anchor/1", "target/*", math.nan, a["anchor/1"]),
+               ToaSample("anchor/2", "target/*", 3.0, None),
+               ToaSample("mobile/9", "target/*", 3.0, None),
+               ToaSample("anchor/3", "target/99999", 2.0, a["anchor/3"])]
+    est = bank.step(EpochData(0, 0.0, samples))
+    assert est.tracks == [] and est.epoch == 0
+
+
+def test_settings_table_is_validated():
+    with pytest.raises(ScenarioError) as e:
+        bank_settings(load_scenario("multi4", ["multi.tracker.gate=-1"]))
+    assert e.value.field == "multi.tracker.gate"
+
+
+def test_static_fusion_baseline_tracks_a_clean_scene_and_counts_its_tuples():
+    sc = _multi("multi.detection.false_toas=[0, 1]", epochs=6)
+    tr = simulate_multi(sc, "static", seed=3)
+    s = score_multi(tr, sc.multi.gospa_cutoff, 0.5)
+    assert s.missed[2:].max() == 0  # confirmed after 2 hits in 3 epochs
+    assert s.hypotheses.min() > 100  # every partial tuple counted
+    bank = simulate_multi(sc, seed=3)
+    assert score_multi(bank, 5.0, 0.5).hypotheses.mean() < s.hypotheses.mean() / 5
+
+
+def test_clutter_label_is_not_an_origin_the_bank_sees():
+    sc = _multi()
+    w = MultiWorld(sc)
+    ep = MultiMeasurement.from_scenario(sc, w.tagged(), 0).epoch(
+        0, 0.0, sc.anchor_positions(), w.emitters(0), {e: 0.0 for e in w.emitters(0)},
+        w.emitting(0))
+    assert CLUTTER in ep.origins
+    assert all(s.emitter == "target/*" for s in ep.data.samples)
+    assert dataclasses.is_dataclass(ep.data)
