@@ -29,6 +29,18 @@ def main(argv: list[str] | None = None) -> int:
             from . import launch
 
             return int(launch.main(argv[1:]) or 0)
+        if argv and argv[0] == "scenes":
+            from . import scenes
+
+            return int(scenes.main(argv[1:]) or 0)
+        if argv and argv[0] == "cert":
+            from . import security
+
+            return security.cert_main(argv[1:])
+        if argv and argv[0] == "replay":  # a recorded flight over Zenoh (issue 16)
+            from .services.replay.__main__ import main as replay
+
+            return int(replay(argv[1:]) or 0)
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
@@ -119,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     le = sub.add_parser("estimators", help="list the registered estimators")
     le.set_defaults(func=cmd_estimators)
 
+    from .flight_cli import add_parser as add_track  # recorded flights (issue 16)
+
+    add_track(sub)
+
     # the catalogue of past runs (catalog.py): reads what `toatrack launch` writes
     lr = sub.add_parser("runs", help="list past runs: id, date, scenario, estimator, epochs, "
                                      "target RMSE, capture epoch, status")
@@ -133,7 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--no-viewer", action="store_true", help="only print the summary")
     sh.set_defaults(func=cmd_show)
 
-    for name in ("launch", *SERVICES):
+    sub.add_parser("scenes", help="generated scenes: list the families, or write one as a "
+                   "TOML file (see `toatrack scenes -h`)", add_help=False)
+    # secure runs' certificates (security.py, the ops branch; parsed there: cryptography
+    # is imported only for it)
+    sub.add_parser("cert", help="issue a certificate for a secure run: `toatrack cert "
+                                "observer RUN_DIR` (read-only: estimates, commands, health)",
+                   add_help=False)
+    for name in ("launch", "replay", *SERVICES):
         sub.add_parser(name, help=f"distributed system: {name} (see `toatrack {name} -h`)",
                        add_help=False)
     return p

@@ -42,7 +42,16 @@ PROJECT_IMAGE = "toatrack:latest"
 ALWAYS, ON_FAILURE, NEVER = "always", "on-failure", "never"
 RESTART_POLICIES = (ALWAYS, ON_FAILURE, NEVER)
 
+# liveness deadline: the longest time between two answers of a service in normal runs was
+# 0.3-0.6 s at load 18-33 on two cores (launch.json "liveness")
+ANSWER_S = 1.5
+# a service silent this long is killed and restarted: a fusion frozen 3 s is silent 4.5 s
+# while it catches up (killed at 6 s it lost the run); the links' lease is as long
+# (transport.DEFAULT_LEASE_MS), so a service silent longer is lost to its peers anyway
+HANG_S = 10.0
+
 # every message type Zenoh's access control filters (zenoh 1.x names)
+OBSERVER = "observer"  # the read-only role (ROLES, access_policy)
 ACL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable",
                 "reply", "liveliness_token", "declare_liveliness_subscriber",
                 "liveliness_query")
@@ -65,17 +74,28 @@ class Role:
     process: bool = True  # False: a participant that is not a service (the runner)
     clock: bool = False  # waits for every other node before going ready (the target)
     relays: bool = False  # routes others' traffic (the router)
+    # liveness (launch.Runner): a service that has not answered its health query for
+    # `answer_s` is reported (frozen or hung); after `hang_s` it is killed and restarted per
+    # its restart policy (None: never killed, only reported). Waiting first, because a
+    # restart costs ~1-2 s of downtime and its own catch-up: a merely slow service that
+    # comes back is better waited for, one that does not is restarted.
+    answer_s: float = ANSWER_S
+    hang_s: float | None = HANG_S
 
 
 ROLES: dict[str, Role] = {
     "router": Role(queries=(), relays=True),
     # the recorder also keeps the run's recent state for services restarted mid-run
     # (services/state.py): it answers gets on the keys of what it keeps
+    # a restarted recorder starts a new segment and loses what came meanwhile: waited
+    # for longer (its own stall detection names the epochs at risk)
     "recorder": Role(subscribes=("**",), liveliness_subscribes=("health/**",),
-                     serves=("toa/**", "estimate/**", "cmd/**", "truth/mobile/*"),
-                     after=("router",)),
-    "fusion": Role(publishes=("estimate/**",), subscribes=("toa/**", "cmd/**"),
-                   queries=("health/**", "estimate/**", "cmd/**", "toa/**"),
+                     serves=("toa/**", "estimate/**", "cmd/**", "truth/mobile/*",
+                             "state/**"),
+                     after=("router",), hang_s=20.0),
+    # fusion alone publishes its track state (what a restarted fusion resumes from)
+    "fusion": Role(publishes=("estimate/**", "state/fusion/**"), subscribes=("toa/**", "cmd/**"),
+                   queries=("health/**", "estimate/**", "cmd/**", "toa/**", "state/**"),
                    liveliness_subscribes=("health/anchor/**",), after=("recorder",)),
     "navigator": Role(publishes=("cmd/**",), subscribes=("estimate/**",),
                       after=("fusion",)),
@@ -86,10 +106,17 @@ ROLES: dict[str, Role] = {
                    queries=("health/**", "truth/mobile/{id}"), after=("navigator",)),
     # the world's clock: restarting it would emit the run's epochs a second time
     "target": Role(publishes=("truth/target/**",), after=("anchor", "mobile"), restart=NEVER,
-                   clock=True),
+                   clock=True, hang_s=None),
     # `toatrack launch` itself: watches estimates (progress, exit rule), the truth (the live
     # position error and range), and liveliness (a service lost mid-run)
     "launch": Role(subscribes=("estimate/**", "truth/**"), liveliness_queries=("health/**",),
+                   liveliness_subscribes=("health/**",), process=False),
+    # a user's own read-only subscriber (a dashboard, a bridge): estimates, commands and
+    # health, nothing published. Its certificates (`toatrack cert observer`) all carry the CN
+    # observer-0, the subject every policy names: one issued after the router started is
+    # covered (Zenoh's policy cannot change at run time). Not in `nodes()`: no process, and
+    # no certificate unless one is asked for.
+    OBSERVER: Role(subscribes=("estimate/**", "cmd/**"), liveliness_queries=("health/**",),
                    liveliness_subscribes=("health/**",), process=False),
 }
 
@@ -114,6 +141,8 @@ class Node:
     process: bool = True
     clock: bool = False
     relays: bool = False
+    answer_s: float = ANSWER_S
+    hang_s: float | None = HANG_S
 
     @property
     def health(self) -> str:
@@ -146,8 +175,8 @@ def _node(service: str, ident: int | str, args=()) -> Node:
                 subscribes=fill(r.subscribes), queries=fill(r.queries),
                 liveliness_subscribes=fill(r.liveliness_subscribes),
                 liveliness_queries=fill(r.liveliness_queries), serves=fill(r.serves),
-                after=r.after,
-                restart=r.restart, process=r.process, clock=r.clock, relays=r.relays)
+                after=r.after, restart=r.restart, process=r.process, clock=r.clock,
+                relays=r.relays, answer_s=r.answer_s, hang_s=r.hang_s)
 
 
 def _stages() -> dict[str, int]:
@@ -302,7 +331,13 @@ def stop_groups(table: list[Node]) -> list[list[Node]]:
     return [g for g in [producers, *[[s] for s in sinks], routers] if g]
 
 
-def access_policy(table: list[Node], run: str, *, peers: bool = False) -> dict:
+def observer_node() -> Node:
+    """The observer's node (CN observer-0): in every policy, in no table."""
+    return _node(OBSERVER, 0)
+
+
+def access_policy(table: list[Node], run: str, *, peers: bool = False,
+                  observer: bool = True) -> dict:
     """The Zenoh `access_control` section for a run (zenoh 1.x schema).
 
     Default deny. Every node is a subject by its certificate's common name. Ingress (what
@@ -312,16 +347,20 @@ def access_policy(table: list[Node], run: str, *, peers: bool = False) -> dict:
     the run prefix for every known subject: it only ever receives what its own (checked)
     subscriptions, queries and queryables ask for. With `peers` (every service a peer
     enforcing this same policy), the router is a subject too and may forward anything
-    under the prefix, since what it forwards passed its own ingress check first."""
+    under the prefix, since what it forwards passed its own ingress check first. With
+    `observer`, the read-only observer subject (ROLES["observer"]) is in it too."""
     pre = f"toatrack/{run}"
 
     def keys(ks):
         return [f"{pre}/{k}" for k in ks]
 
     rules = [{"id": "egress", "permission": "allow", "flows": ["egress"],
-              "messages": list(ACL_MESSAGES), "key_exprs": [f"{pre}/**"]}]
+              "messages": list(ACL_MESSAGES),
+              "key_exprs": [f"{pre}/**"]}]
     subjects, policies = [], []
     members = [n for n in table if peers or not n.relays]
+    if observer and not any(n.service == OBSERVER for n in members):
+        members.append(observer_node())  # so that an observer issued later is covered
     for n in members:
         subjects.append({"id": n.common_name, "cert_common_names": [n.common_name]})
         grants = [("put", keys(n.publishes)),
