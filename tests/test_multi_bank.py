@@ -179,3 +179,50 @@ def test_clutter_label_is_not_an_origin_the_bank_sees():
     assert CLUTTER in ep.origins
     assert all(s.emitter == "target/*" for s in ep.data.samples)
     assert dataclasses.is_dataclass(ep.data)
+
+
+def test_births_with_pursuers_listening():
+    """The mobiles hear the targets too, but births are drawn from anchor TOAs only: a
+    mobile without one of a birth's TOAs is no evidence against it. With the four pursuers
+    of multi4, all four anonymous emitters have confirmed tracks from epoch 0 (before, the
+    four mobiles counted as four missed detections each birth and two emitters were never
+    tracked)."""
+    sc = resolved(load_scenario("multi4", ["epochs=4"]), ["map"])
+    tr = simulate_multi(sc, seed=0)
+    assert [len(e.confirmed) for e in tr.estimates] == [4] * 4
+    s = score_multi(tr, sc.multi.gospa_cutoff, sc.navigation.capture_radius)
+    assert s.missed.sum() == 0 and s.false.sum() == 0
+
+
+def test_mixed_tagged_and_anonymous_targets():
+    """Targets 0 and 1 carry ids, 2 and 3 do not: the tagged ones are tracked under their
+    own ids and take no anonymous TOA, the others get anonymous tracks (ids >= 1000)."""
+    sc = _multi("targets.0.tagged=true", "targets.1.tagged=true", epochs=6)
+    tr = simulate_multi(sc, seed=3)
+    for est in tr.estimates[1:]:
+        ids = sorted(t.track for t in est.confirmed)
+        assert ids[:2] == [0, 1] and len(ids) == 4 and min(ids[2:]) >= 1000
+        for t in est.confirmed:
+            assert t.labelled == (t.track < 1000)
+    s = score_multi(tr, sc.multi.gospa_cutoff, 0.5)
+    assert s.swaps == 0 and s.gospa[1:].max() < 2.0
+
+
+def test_ids_ignored_gives_the_id_less_tracker():
+    """`use_labels = false` on a scene where every target is tagged is the id-less tracker:
+    the ids change no TOA (paired draws), so its tracks are, to the bit, those of the same
+    scene without ids; and the bank that uses the ids has the four targets under their own
+    ids every epoch."""
+    tagged = [f"targets.{k}.tagged=true" for k in range(4)]
+    sc = _multi(*tagged, epochs=6)
+    blind = simulate_multi(sc, seed=11, settings=bank_settings(sc, use_labels=False))
+    anon = simulate_multi(_multi(epochs=6), seed=11)
+    given = simulate_multi(sc, seed=11)
+    for b, a in zip(blind.estimates, anon.estimates, strict=True):
+        assert [t.track for t in b.tracks] == [t.track for t in a.tracks]
+        assert all(np.array_equal(x.estimate.position, y.estimate.position)
+                   for x, y in zip(b.tracks, a.tracks, strict=True))
+        assert all(t.track >= 1000 for t in b.tracks)
+    assert [len(e.confirmed) for e in blind.estimates[2:]] == [4] * 4
+    for est in given.estimates:
+        assert sorted(t.track for t in est.confirmed) == [0, 1, 2, 3]

@@ -132,16 +132,22 @@ def _conditioned(ctx: Context, scan: Scan, prior: Prior, d: np.ndarray, u: np.nd
     return e, np.maximum(var, 1e-12)
 
 
-def evidence(ctx: Context, scan: Scan, prior: Prior, rows: np.ndarray) -> tuple[float, float]:
+def evidence(ctx: Context, scan: Scan, prior: Prior, rows: np.ndarray,
+             anchors_only: bool = False) -> tuple[float, float]:
     """(log likelihood ratio, offset) of `rows` as one track's emission, every receiver of
-    the scan that got none of them a missed detection."""
+    the scan that got none of them a missed detection (with `anchors_only`, every anchor:
+    a birth is drawn from anchor TOAs only, so a mobile without one of its rows is no
+    evidence against it)."""
+    group = scan.row_receiver[rows]
     n_recv = len(scan.receivers)
+    if anchors_only:
+        index = np.cumsum(scan.is_anchor) - 1  # receiver -> anchor number
+        group, n_recv = index[group], int(scan.is_anchor.sum())
     if len(rows) == 0:
         return n_recv * math.log1p(-ctx.pd) if ctx.pd < 1 else -_LOG_CAP, 0.0
     d, v, _ = _geometry(prior, scan)
     post = offset_posterior(ctx.lik, scan.rho[rows] - d[rows], d[rows], v[rows],
-                            scan.row_receiver[rows], n_recv, ctx.pd, ctx.density,
-                            ctx.prior_var)
+                            group, n_recv, ctx.pd, ctx.density, ctx.prior_var)
     assert post is not None
     return post.log_evidence, post.b
 

@@ -212,5 +212,5 @@ def _refine(ctx: Context, scan: Scan, pool: np.ndarray, rows: np.ndarray, dim: i
     if len(inl) < min_rows:
         return None
     prior = Prior(y, cov[:dim, :dim], np.zeros(dim))
-    log_ev, b = evidence(ctx, scan, prior, inl)
+    log_ev, b = evidence(ctx, scan, prior, inl, anchors_only=True)
     return Birth(y, cov[:dim, :dim], inl, b, log_ev)
