@@ -95,28 +95,34 @@ def _remember_rows(monkeypatch):
 
 @pytest.mark.parametrize("associator", ["gnn", "jpda"])
 def test_association_without_ids_finds_each_emitter_and_its_toas(associator):
-    """Four anonymous emitters, Pd 0.95, 1-2 false TOAs per anchor: from epoch 1 on four
-    confirmed tracks, and nearly every TOA a track takes is its emitter's."""
+    """Four anonymous emitters, Pd 0.95, 1-2 false TOAs per anchor: from epoch 2 on four
+    confirmed tracks, and nearly every TOA a track takes is its emitter's. (Births at
+    once, birth_scans = 1, as the association is what is judged here; the two-scan birth
+    is test_two_scan_birth_needs_a_candidate_where_it_recurs)"""
     sc = _multi()
-    share, confirmed = _origins_right(sc, 11, bank_settings(sc, associator=associator))
+    share, confirmed = _origins_right(sc, 11, bank_settings(sc, associator=associator,
+                                                            birth_scans=1))
     assert share >= 0.85  # measured ~0.9 (wrong ones: TOAs within the noise of the true one)
     assert confirmed[2:] == [4] * (sc.epochs - 2)
 
 
 def test_clean_scene_is_tracked_exactly():
-    """Nearly noise-free, every TOA heard, none false: four tracks from epoch 0 within a few
-    centimetres. (A track may still take another emitter's TOA where two TOAs at an anchor
-    coincide within the noise: 2 % of them here, harmless by construction.)"""
+    """Nearly noise-free, every TOA heard, none false: four tracks from epoch 1 (two-scan
+    birth: candidates at epoch 0, born where they recur) within a few centimetres. (A
+    track may still take another emitter's TOA where two TOAs at an anchor coincide
+    within the noise: 2 % of them here, harmless by construction.)"""
     sc = _multi("multi.detection.probability=1.0", "multi.detection.false_toas=[0, 0]",
                 "noise.multipath_db=40", "noise.sensing_db=40")
     share, confirmed = _origins_right(sc, 2)
-    assert share >= 0.95 and confirmed == [4] * sc.epochs
+    assert share >= 0.95 and confirmed == [0] + [4] * (sc.epochs - 1)
     s = score_multi(simulate_multi(sc, seed=2), sc.multi.gospa_cutoff, 0.5)
-    assert s.gospa.max() < 0.5 and s.cardinality_error.sum() == 0
+    assert s.gospa[1:].max() < 0.5 and s.cardinality_error[1:].sum() == 0
+    assert s.missed[0] == 4  # nothing reported before a candidate recurs
 
 
 def test_birth_and_death():
-    """A target that appears at epoch 4 gets a confirmed track within two epochs; one that
+    """A target that appears at epoch 4 gets a confirmed track within two epochs (two-scan
+    birth: a candidate at epoch 4 or 5, born where it recurs the epoch after); one that
     stops emitting after epoch 5 is no longer reported three epochs later (existence
     0.98, 0.70, 0.10 after 1, 2, 3 silent epochs at silence = 0.05); nothing else."""
     sc = _multi("targets.1.first_epoch=4", "targets.3.last_epoch=5", epochs=14)
@@ -125,7 +131,7 @@ def test_birth_and_death():
     alive = [len(t) for t in tr.truth]
     assert alive == [3] * 4 + [4] * 2 + [3] * 8
     assert n[1:4] == [3] * 3  # targets 0, 2, 3
-    assert n[5] == 4  # target 1 in by epoch 5
+    assert n[6] == 4  # target 1 in by epoch 6
     assert n[9:] == [3] * 5  # target 3 out by epoch 9
     s = score_multi(tr, sc.multi.gospa_cutoff, 0.5)
     assert s.false.sum() <= 2 and s.swaps == 0
@@ -189,9 +195,9 @@ def test_births_with_pursuers_listening():
     tracked)."""
     sc = resolved(load_scenario("multi4", ["epochs=4"]), ["map"])
     tr = simulate_multi(sc, seed=0)
-    assert [len(e.confirmed) for e in tr.estimates] == [4] * 4
+    assert [len(e.confirmed) for e in tr.estimates] == [0, 4, 4, 4]
     s = score_multi(tr, sc.multi.gospa_cutoff, sc.navigation.capture_radius)
-    assert s.missed.sum() == 0 and s.false.sum() == 0
+    assert s.missed[1:].sum() == 0 and s.false.sum() == 0
 
 
 def test_mixed_tagged_and_anonymous_targets():
@@ -223,6 +229,36 @@ def test_ids_ignored_gives_the_id_less_tracker():
         assert all(np.array_equal(x.estimate.position, y.estimate.position)
                    for x, y in zip(b.tracks, a.tracks, strict=True))
         assert all(t.track >= 1000 for t in b.tracks)
-    assert [len(e.confirmed) for e in blind.estimates[2:]] == [4] * 4
     for est in given.estimates:
         assert sorted(t.track for t in est.confirmed) == [0, 1, 2, 3]
+
+
+def _clean_epochs(sc, seed, n):
+    world = MultiWorld(sc)
+    meas = MultiMeasurement.from_scenario(sc, world.tagged(), seed)
+    for j in range(n):
+        t = world.epoch_time(j)
+        em = world.emitters(j)
+        te = {e: meas.base.emission_time(j, e, t) for e in em}
+        yield meas.epoch(j, t, sc.anchor_positions(), em, te, world.emitting(j)).data
+
+
+def test_two_scan_birth_needs_a_candidate_where_it_recurs():
+    """birth_scans = 1 starts the four tracks at epoch 0; 2 finds them as candidates at
+    epoch 0 and starts them at epoch 1 where they recur; and when the previous epoch's
+    candidates were elsewhere (here: moved 10 m away), nothing is born."""
+    from toatrack.multi.birth import Candidates
+
+    sc = _multi("multi.detection.probability=1.0", "multi.detection.false_toas=[0, 1]",
+                epochs=3)
+    once = TrackerBank(sc, bank_settings(sc, birth_scans=1), 2)
+    assert [len(once.step(d).confirmed) for d in _clean_epochs(sc, 2, 2)] == [4, 4]
+    two = TrackerBank(sc, bank_settings(sc), 2)
+    assert [len(two.step(d).confirmed) for d in _clean_epochs(sc, 2, 2)] == [0, 4]
+    moved = TrackerBank(sc, bank_settings(sc), 2)
+    d0, d1 = list(_clean_epochs(sc, 2, 2))
+    assert moved.step(d0).tracks == []
+    c = moved._candidates
+    assert c is not None and len(c.positions) >= 4
+    moved._candidates = Candidates(c.positions + 10.0, c.covs)
+    assert moved.step(d1).tracks == []

@@ -39,7 +39,7 @@ from ..model import EpochData, Estimate, ToaSample
 from ..scenario import Scenario
 from ..world import cap_speed
 from .associate import Association, Context, Scan, associate
-from .birth import find_births
+from .birth import Candidates, find_births
 from .measurement import ClutterModel
 from .settings import BankSettings, bank_settings
 from .tracks import (
@@ -87,6 +87,8 @@ class TrackerBank:
         self.tracks: list[Track] = []
         self.next_id = ANONYMOUS_BASE
         self.last_epoch: int | None = None
+        self._candidates: Candidates | None = None  # the last epoch's birth candidates
+        self._dt = 0.0
         self.mobiles = {k: np.asarray(m.start, float).copy()
                         for k, m in zip(self.mids, self.sc.mobiles, strict=True)}
         self.mobiles_cov = {k: 0.01 * np.eye(self.m) for k in self.mids}
@@ -101,6 +103,7 @@ class TrackerBank:
         dt = 0.0 if self.last_epoch is None else \
             (data.epoch - self.last_epoch) * self.sc.epoch_interval
         self.last_epoch = data.epoch
+        self._dt = dt
         labelled, anonymous, mobile_rows = self._split(data)
         ctx = self._context()
         scan = self._scan(data, anonymous, dt, controls)
@@ -134,7 +137,8 @@ class TrackerBank:
         self._delete()
         t2, c2 = time.perf_counter(), time.thread_time()
         born = self._births_labelled(data, labelled, mobile_rows, controls, expected, outputs)
-        born += self._births_anonymous(ctx, scan, assoc.unassigned, data, mobile_rows,
+        born += self._births_anonymous(self._context(births=True), scan, assoc.unassigned,
+                                       data, mobile_rows,
                                        controls, expected, outputs, counts)
         t_birth, c_birth = time.perf_counter() - t2, time.thread_time() - c2
         counts["births"] = born
@@ -181,8 +185,11 @@ class TrackerBank:
         C = S.prior_inflation * p.cov + S.prior_floor * np.eye(self.m)
         return Prior(p.position, C, p.velocity)
 
-    def _context(self) -> Context:
-        n_tracks = len(self.tracks)
+    def _context(self, births: bool = False) -> Context:
+        """Association judges a track's TOAs against everything else at a receiver: the
+        false TOAs and the other tracks' TOAs. A birth is drawn from the TOAs no track
+        took, so against the false ones only."""
+        n_tracks = 0 if births else len(self.tracks)
         c = self.clutter
         width = c.signal_speed * (c.window[1] - c.window[0])
         mean = c.false_mean + c.detection_probability * max(n_tracks - 1, 0)
@@ -300,11 +307,13 @@ class TrackerBank:
                           outputs: dict[int, tuple[Estimate, int]],
                           counts: dict[str, int]) -> int:
         if len(pool) == 0:
+            self._candidates = None
             return 0
         n_recv = int(scan.is_anchor.sum())
         need = max(self.min_anchors + 1,
                    math.ceil(self.settings.birth_min_fraction * n_recv))
-        births, tuples = find_births(ctx, scan, pool, self.m, need, self.region)
+        births, tuples, self._candidates = find_births(ctx, scan, pool, self.m, need,
+                                                       self.region, self._candidates, self._dt)
         counts["birth_tuples"] = tuples
         S = self.settings
         for b in births:

@@ -9,6 +9,14 @@ smallest normal score, the candidate's own uncertainty included). Candidates wit
 `birth_min_fraction` of the receivers heard are refined by the TDOA fix on their inliers
 (estimators/kalman.tdoa_fix) and re-verified; disjoint ones are born, best first.
 
+Two scans (`birth_scans = 2`, the default): a candidate is born only if one of the previous
+epoch's candidates (every refined one above `birth_min_evidence`, born or not) lies within
+`birth_speed * dt` plus `birth_gate` standard deviations of it. At the start, four emitters
+and their false TOAs give candidates made of TOAs of several emitters (the offsets are
+free per tuple) that are as evident in one epoch as the true ones, and born first they take
+the true ones' TOAs; their TOAs come from emissions with independent offsets, so they do
+not recur where they were, while an emitter does.
+
 A target missed at a base anchor is found at a later epoch (new draws). `tuples` counts the
 association hypotheses evaluated (minimal tuples solved).
 """
@@ -34,6 +42,15 @@ class Birth:
     rows: np.ndarray  # scan rows of the new track
     offset: float
     log_evidence: float  # its TOAs as one emission against clutter (associate.evidence)
+
+
+@dataclass
+class Candidates:
+    """The refined candidates of an epoch (born or not): where the next epoch looks for
+    their recurrence (two-scan birth)."""
+
+    positions: np.ndarray  # (n, m)
+    covs: np.ndarray  # (n, m, m)
 
 
 def _base_anchors(counts: dict[int, int], positions: np.ndarray, m: int,
@@ -120,43 +137,66 @@ def _verify(ctx: Context, scan: Scan, pool: np.ndarray, y: np.ndarray, b: np.nda
 
 
 def find_births(ctx: Context, scan: Scan, pool: np.ndarray, dim: int, min_rows: int,
-                region: tuple[np.ndarray, np.ndarray]) -> tuple[list[Birth], int]:
-    """New tracks from the anchor rows `pool` (module docstring); (births, tuples solved).
-    A round that finds a birth is followed by one on other base anchors (up to
-    `birth_rounds`): several emitters appear at once at start-up, and one missed at a
-    base anchor of the first round is found by the next."""
+                region: tuple[np.ndarray, np.ndarray], previous: Candidates | None = None,
+                dt: float = 0.0) -> tuple[list[Birth], int, Candidates]:
+    """New tracks from the anchor rows `pool` (module docstring); (births, tuples solved,
+    this epoch's candidates for the next). Each round is followed by one on other base
+    anchors (up to `birth_rounds`): several emitters appear at once at start-up, and one
+    missed at a base anchor of a round (or whose TOA there a track took) is found by the
+    next. With `birth_scans = 2` only candidates near one of `previous` are born."""
     pool = pool[scan.is_anchor[scan.row_receiver[pool]]]
     births: list[Birth] = []
+    seen: list[Birth] = []
     tuples = 0
     avoid: set[int] = set()
+    two = ctx.settings.birth_scans >= 2
+    if two and previous is None:  # nothing to recur from: this epoch only finds candidates
+        previous = Candidates(np.zeros((0, dim)), np.zeros((0, dim, dim)))
     for _ in range(ctx.settings.birth_rounds):
-        found, n, base = _round(ctx, scan, pool, dim, min_rows, region, avoid)
+        found, n, base, cands = _round(ctx, scan, pool, dim, min_rows, region, avoid,
+                                       previous if two else None, dt)
         tuples += n
         births += found
-        if not found:
+        seen += cands
+        if not base:
             break
         taken = {r for b in found for r in b.rows.tolist()}
         pool = np.array([r for r in pool.tolist() if r not in taken], int)
         avoid |= set(base)
-    return births, tuples
+    if seen:
+        cur = Candidates(np.array([b.position for b in seen]), np.array([b.cov for b in seen]))
+    else:
+        cur = Candidates(np.zeros((0, dim)), np.zeros((0, dim, dim)))
+    return births, tuples, cur
+
+
+def _recurs(ctx: Context, birth: Birth, previous: Candidates, dt: float) -> bool:
+    """A candidate of the previous epoch within reach of `birth` (module docstring)."""
+    if len(previous.positions) == 0:
+        return False
+    S = ctx.settings
+    d = np.linalg.norm(previous.positions - birth.position[None, :], axis=1)
+    sd = np.sqrt(np.trace(previous.covs + birth.cov[None], axis1=1, axis2=2))
+    return bool(np.any(d <= S.birth_speed * dt + S.birth_gate * sd))
 
 
 def _round(ctx: Context, scan: Scan, pool: np.ndarray, dim: int, min_rows: int,
-           region: tuple[np.ndarray, np.ndarray], avoid: set[int]
-           ) -> tuple[list[Birth], int, list[int]]:
+           region: tuple[np.ndarray, np.ndarray], avoid: set[int],
+           previous: Candidates | None, dt: float
+           ) -> tuple[list[Birth], int, list[int], list[Birth]]:
     S = ctx.settings
     counts: dict[int, int] = {}
     for r in scan.row_receiver[pool].tolist():
         counts[r] = counts.get(r, 0) + 1
     if len(counts) < max(min_rows, dim + 2):
-        return [], 0, []
+        return [], 0, [], []
     base = _base_anchors(counts, scan.positions, dim, avoid)
     if base is None:
-        return [], 0, []
+        return [], 0, [], []
     per = [pool[scan.row_receiver[pool] == r] for r in base]
     n_tuples = math.prod(len(p) for p in per)
     if n_tuples > S.birth_max_tuples:
-        return [], 0, base
+        return [], 0, base, []
     tuples = np.array(list(itertools.product(*per)), int)  # (T, m+2) scan rows
     A = scan.positions[scan.row_receiver[tuples]]
     y, b, ok = _solve(A, scan.rho[tuples], ctx.lik)
@@ -164,7 +204,7 @@ def _round(ctx: Context, scan: Scan, pool: np.ndarray, dim: int, min_rows: int,
     ok &= np.all((y >= lo) & (y <= hi), axis=1)
     ok &= np.abs(b) <= 5.0 * math.sqrt(ctx.prior_var) + 1.0
     if not ok.any():
-        return [], n_tuples, base
+        return [], n_tuples, base, []
     y, b, tuples = y[ok], b[ok], tuples[ok]
     sd = np.array([_fix_cov(ctx.lik, scan.positions[scan.row_receiver[t]], yy)
                    for t, yy in zip(tuples, y, strict=True)])
@@ -185,9 +225,11 @@ def _round(ctx: Context, scan: Scan, pool: np.ndarray, dim: int, min_rows: int,
     for birth in sorted(refined.values(), key=lambda c: -c.log_evidence):
         if taken.intersection(birth.rows.tolist()):
             continue
+        if previous is not None and not _recurs(ctx, birth, previous, dt):
+            continue
         births.append(birth)
         taken.update(birth.rows.tolist())
-    return births, n_tuples, base
+    return births, n_tuples, base, list(refined.values())
 
 
 def _refine(ctx: Context, scan: Scan, pool: np.ndarray, rows: np.ndarray, dim: int,

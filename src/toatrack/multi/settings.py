@@ -72,12 +72,18 @@ class BankSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_o
     birth_gate: Annotated[float, _M(gt=0, description=(
         "birth: normal-score gate of a TOA to a candidate fix"))] = 3.0
     birth_rounds: Annotated[int, _M(ge=1, le=8, description=(
-        "birth: a round that finds a new track is followed by one on other base anchors, "
-        "this many rounds at most"))] = 3
+        "birth: rounds of minimal tuples per epoch, each on other base anchors than the "
+        "rounds before"))] = 3
     birth_min_evidence: Annotated[float, _M(description=(
         "birth: a candidate's TOAs must be at least e^this times likelier as one emission "
         "than as clutter (log likelihood ratio; with birth_probability 1e-3, 9.2 gives "
         "an existence of 0.9)"))] = 9.2
+    birth_scans: Annotated[int, _M(ge=1, le=2, description=(
+        "birth: 2, a candidate is born only where a candidate of the previous epoch was "
+        "(within birth_speed * dt plus birth_gate standard deviations): the candidates made "
+        "of several emitters' TOAs do not recur; 1, born at once"))] = 2
+    birth_speed: Annotated[float, _M(ge=0, description=(
+        "birth (two scans): the fastest target, m/s"))] = 1.0
     birth_max_refine: Annotated[int, _M(ge=1, description=(
         "birth: candidates refined per round at most (most inliers first)"))] = 64
     birth_max_tuples: Annotated[int, _M(ge=1, description=(
