@@ -89,6 +89,7 @@ def _figure_tracking(summ: dict, epochs: int) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    OUT.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     labels = {"ids": "bank, given the ids", "gnn": "bank, no ids (gnn)",
               "jpda": "bank, no ids (jpda)", "static": "static fusion + GNN"}
