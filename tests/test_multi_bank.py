@@ -262,3 +262,26 @@ def test_two_scan_birth_needs_a_candidate_where_it_recurs():
     assert c is not None and len(c.positions) >= 4
     moved._candidates = Candidates(c.positions + 10.0, c.covs)
     assert moved.step(d1).tracks == []
+
+
+def test_simulate_cli_routes_a_targets_scenario_to_the_bank(tmp_path, capsys):
+    """`toatrack simulate` of a scenario with [[targets]] runs the multi-target study: its
+    table and JSON (GOSPA by epoch, swaps), the ids reference beside the id-less bank;
+    an unknown tracker name is refused with a message, not a traceback."""
+    import json
+
+    from toatrack.cli import main
+
+    out = tmp_path / "multi.json"
+    rc = main(["simulate", "multi4", "--estimators", "gnn,ids", "--runs", "1", "--epochs",
+               "4", "--seed", "3", "--json", str(out), "--set", "mobiles=[]"])
+    assert rc == 0
+    assert "GOSPA" in capsys.readouterr().out
+    d = json.loads(out.read_text())
+    assert d["multi_target"] and d["targets"] == 4 and d["gospa"]["cutoff_m"] == 5.0
+    gnn, ids = d["trackers"]["gnn"], d["trackers"]["ids"]
+    assert len(gnn["gospa_by_epoch_m"]) == 4
+    assert gnn["gospa_by_epoch_m"][0] == pytest.approx(math.sqrt(4 * 12.5))  # two-scan
+    assert ids["cardinality_error_mean"] == 0.0 and ids["gospa_mean_m"] < 1.0
+    assert main(["simulate", "multi4", "--estimators", "nope", "--runs", "1"]) == 2
+    assert "unknown multi-target tracker" in capsys.readouterr().err
