@@ -5,10 +5,12 @@ time x c, minus a reference), d the true distance, e the range error. Each class
 vectorised over rows, the negative log-density of e (which may depend on d) and what a
 Gauss-Newton / Fisher-scoring step needs:
 
-    terms(e, d) -> (nll, g_e, g_d, h)
+    terms(e, d, extra_var) -> (nll, g_e, g_d, h)
         nll = -log f(e; d), g_e = d nll / d e, g_d = d nll / d d (at fixed e, the scale's
         dependence on d), h > 0 the curvature used for d^2 nll / d e^2 (exact where the
-        density is log-concave in e, its Fisher information where it is not);
+        density is log-concave in e, its Fisher information where it is not), with
+        `extra_var` (m^2, per row or scalar) of independent Gaussian error added (a
+        linearisation's error: the phi rows of a mobile next to the target);
     score(e, d, extra_var) -> the normal score Phi^-1(F(e)) of each residual (a calibrated
         standardised residual for gating, whatever the shape), with `extra_var` (m^2) of
         independent Gaussian uncertainty added (the predicted state's, at the prediction);
@@ -48,7 +50,7 @@ class Likelihood(Protocol):
 
     name: str
 
-    def terms(self, e: np.ndarray, d: np.ndarray
+    def terms(self, e: np.ndarray, d: np.ndarray, extra_var: np.ndarray | float = 0.0
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
 
     def score(self, e: np.ndarray, d: np.ndarray, extra_var: np.ndarray | float = 0.0
@@ -85,8 +87,10 @@ class SkewNormal:
         w = np.sqrt(w2)
         return a, w2, w, a / (s * w)
 
-    def terms(self, e, d):
-        s, sp = self.sigma_s, self.sigma_p
+    def terms(self, e, d, extra_var=0.0):
+        sp = self.sigma_p
+        s = self.sigma_s if np.isscalar(extra_var) and extra_var == 0.0 else np.sqrt(
+            self.sigma_s ** 2 + extra_var)
         a = sp * d
         w2 = a * a + s * s
         w = np.sqrt(w2)
@@ -144,8 +148,9 @@ class UniformMultipath:
     def _A(self, d):
         return np.maximum(_SQRT12 * self.sigma_p * d, 1e-3 * self.sigma_s)
 
-    def terms(self, e, d):
-        s = self.sigma_s
+    def terms(self, e, d, extra_var=0.0):
+        s = self.sigma_s if np.isscalar(extra_var) and extra_var == 0.0 else np.sqrt(
+            self.sigma_s ** 2 + extra_var)
         A = self._A(d)
         al, be = e / s, (e - A) / s
         logD = _log_diff_ndtr(al, be)
@@ -201,9 +206,11 @@ class StudentT:
                        + special.gammaln(nu / 2.0) - special.gammaln((nu + 1.0) / 2.0))
             self._h = (nu + 1.0) / ((nu + 3.0) * self.a ** 2)
 
-    def terms(self, e, d):
+    def terms(self, e, d, extra_var=0.0):
         e = np.asarray(e, float)
         zero = np.zeros_like(e)
+        if not (np.isscalar(extra_var) and extra_var == 0.0):
+            return self._terms_wider(e, np.asarray(extra_var, float))
         if self.gaussian:
             a2 = self.a ** 2
             return self._c + 0.5 * e * e / a2, e / a2, zero, np.full_like(e, self._h)
@@ -211,6 +218,20 @@ class StudentT:
         q = nu * a2 + e * e
         nll = self._c + 0.5 * (nu + 1.0) * np.log1p(e * e / (nu * a2))
         return nll, (nu + 1.0) * e / q, zero, np.full_like(e, self._h)
+
+    def _terms_wider(self, e, extra_var):
+        """terms with extra Gaussian variance: the t's scale widened to the summed variance
+        (a t convolved with a Gaussian is not a t; its variance and tail are kept)."""
+        nu = self.dof
+        if self.gaussian:
+            a2 = self.a ** 2 + extra_var
+            return (0.5 * np.log(a2) + _LOG_SQRT_2PI + 0.5 * e * e / a2, e / a2,
+                    np.zeros_like(e), 1.0 / a2 + np.zeros_like(e))
+        a2 = self.a ** 2 + extra_var * (nu - 2.0) / nu
+        c = self._c + 0.5 * np.log(a2 / self.a ** 2)
+        nll = c + 0.5 * (nu + 1.0) * np.log1p(e * e / (nu * a2))
+        h = (nu + 1.0) / ((nu + 3.0) * a2)
+        return nll, (nu + 1.0) * e / (nu * a2 + e * e), np.zeros_like(e), h + np.zeros_like(e)
 
     def score(self, e, d, extra_var=0.0):
         e = np.asarray(e, float)

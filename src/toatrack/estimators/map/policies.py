@@ -24,7 +24,7 @@ from scipy import stats
 
 from .rows import Link, Rows
 from .settings import MapSettings
-from .solver import MapSolver
+from .solver import MapSolver, Prior
 from .state import StateLayout
 
 _SCORE_CLIP = 4.0  # normal scores are clipped here before averaging (a glitch is one vote)
@@ -59,11 +59,9 @@ class PredictionGate:
         """Too many of an emitter's rows failed a gate: its track is suspect."""
         return failed >= 2 and failed > self.lost_fraction * kept
 
-    def apply(self, solver: MapSolver, rows: Rows, mu: np.ndarray, P: np.ndarray,
-              keep: np.ndarray) -> GateOutcome:
-        d, u = solver.geometry(rows, mu)
-        var = solver.row_variance(rows, u, P)
-        b, z = solver.offsets_gate(rows, d, var, keep, self.glitch_gate)
+    def apply(self, solver: MapSolver, rows: Rows, prior: Prior, keep: np.ndarray
+              ) -> GateOutcome:
+        b, z = solver.offsets_gate(rows, prior, keep, self.glitch_gate)
         fail = (np.abs(z) > self.glitch_gate) & keep
         kept = {int(e_i): int(((rows.emitter == e_i) & keep).sum())
                 for e_i in np.unique(rows.emitter)}
@@ -134,10 +132,58 @@ class InnovationTest:
                 continue
         return out
 
-    def lost(self, nis: dict[int, float]) -> bool:
-        """Some emitter's innovation beyond the gate."""
-        g2 = self.innovation_gate ** 2 * self.layout.m
+    def lost(self, nis: dict[int, float], scale: float = 1.0) -> bool:
+        """Some emitter's innovation (over the consistency scale) beyond the gate."""
+        g2 = self.innovation_gate ** 2 * self.layout.m * scale
         return any(v > g2 for v in nis.values())
+
+
+@dataclass
+class ConsistencyScale:
+    """How much larger the errors are than the fit's curvature says: an exponential
+    average (weight `memory`) of the target's normalised innovation over its dimension,
+    winsorised at the lost-track gate, bounded to [lo, hi].
+
+    The Laplace curvature of a sharp-edged (skewed) likelihood at the MAP is close to its
+    Fisher information, but one sample per link and epoch is far from that asymptote:
+    on Example 1 the errors are 1.9x the curvature's variance, uniformly over the run
+    (before and after capture, along and across the track). The filter's weighting is
+    left as it is (scaling every information term alike leaves the MAP unchanged); the
+    reported covariance and the innovation tests are scaled by this factor."""
+
+    memory: float
+    start: float  # the value before any innovation (a fresh track): counts as one
+    lo: float
+    hi: float
+    gate: float  # the lost-track gate (innovation_gate^2): larger innovations are not used
+    value: float = 1.0
+    samples: int = 0
+
+    @classmethod
+    def from_settings(cls, S: MapSettings) -> ConsistencyScale:
+        on = S.consistency_memory > 0
+        return cls(S.consistency_memory, S.consistency_start if on else 1.0,
+                   0.5 if on else 1.0, 50.0 if on else 1.0, S.innovation_gate ** 2)
+
+    def reset(self) -> None:
+        self.value = self.start
+        self.samples = 0
+
+    def restart(self) -> None:
+        """A track (re)started from one epoch's fix: its curvature is the least to be
+        trusted; start the estimate again from at least `start`."""
+        self.value = max(self.value, self.start)
+        self.samples = 0
+
+    def update(self, nis: float | None, m: int) -> None:
+        """One more innovation: a running mean at first, then the exponential average."""
+        if nis is None or not np.isfinite(nis):
+            return
+        self.samples += 1
+        a = max(self.memory, 1.0 / (self.samples + 1))  # + 1: the start value counts once
+        q = min(nis / (m * self.value), self.gate) * self.value
+        v = (1.0 - a) * self.value + a * q
+        self.value = float(min(max(v, self.lo), self.hi))
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,11 +204,14 @@ class ManeuverAdaptation:
     quantile: float
     test: InnovationTest
 
-    def adapt(self, nis: dict[int, float], P: np.ndarray) -> ManeuverOutcome:
+    def adapt(self, nis: dict[int, float], P: np.ndarray, consistency: float = 1.0
+              ) -> ManeuverOutcome:
+        """The innovation is taken over the consistency scale (ConsistencyScale)."""
         L = self.test.layout
         q = nis.get(0)
         if q is None:
             return ManeuverOutcome(None, False)
+        q /= consistency
         if q > self.test.innovation_gate ** 2 * L.m:
             return ManeuverOutcome(None, True)
         if self.quantile >= 1.0 or q <= stats.chi2.ppf(self.quantile, L.m):

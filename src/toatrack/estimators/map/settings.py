@@ -38,6 +38,20 @@ class MapSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_on
         "std of the mobiles' known deployment positions (m)"))] = 0.1
     use_phi: Annotated[bool, _M(description=(
         "use the mobiles' TOAs of the target (phi rows)"))] = True
+    phi_linearise_ratio: Annotated[float, _M(ge=0, description=(
+        "a phi row whose predicted target-mobile distance is below this x the std of "
+        "their relative position is statistically linearised under the prediction "
+        "(slope and error variance from unscented points) instead of by its Jacobian: a "
+        "mobile on the target leaves the direction of y - z undetermined; 0 turns it "
+        "off"))] = 3.0
+    consistency_memory: Annotated[float, _M(ge=0, le=1, description=(
+        "reported covariance: weight of the newest target innovation (NIS / dimension) in "
+        "the running consistency scale that multiplies position_cov and the lost-track "
+        "and maneuver tests (the fit's curvature under-states the errors of a one-sample "
+        "skewed likelihood); 0 turns the scale off (1)"))] = 0.05
+    consistency_start: Annotated[float, _M(ge=1, description=(
+        "reported covariance: the consistency scale of a fresh or restarted track (its "
+        "one-epoch fix's curvature is the least trusted); counts as one innovation"))] = 3.0
     iterations: Annotated[int, _M(ge=1, le=100, description=(
         "Gauss-Newton iterations per fit at most"))] = 12
     tolerance: Annotated[float, _M(gt=0, description=(

@@ -22,6 +22,17 @@ from .state import StateLayout
 
 
 @dataclass(frozen=True, eq=False)
+class Geometry:
+    """The rows' distances at a state and what the likelihood needs of them."""
+
+    d: np.ndarray  # (n,) modelled distance of each row (the residual is r - b - d)
+    u: np.ndarray  # (n, m) d d / d (emitter position) (a unit vector unless linearised)
+    scale_d: np.ndarray  # (n,) the distance that sets each row's noise scale
+    extra: np.ndarray | float  # (n,) linearisation error variance of each row (or 0.0)
+    linear: np.ndarray  # (n,) bool: the row's distance is linear in the state
+
+
+@dataclass(frozen=True, eq=False)
 class Fit:
     """The end of one MAP fit."""
 
@@ -29,23 +40,95 @@ class Fit:
     b: np.ndarray  # the emitters' offsets (E,)
     H: np.ndarray  # information over (state, offsets) (nv, nv)
     e: np.ndarray  # residuals of the rows (n,)
-    d: np.ndarray  # distances (n,)
-    u: np.ndarray  # unit vectors receiver -> emitter (n, m)
+    g: Geometry  # the rows' geometry at x
     Je: np.ndarray  # d e / d (state, offsets) (n, nv)
 
 
 @dataclass(frozen=True, eq=False)
-class Prior:
-    """The Gaussian prior of a fit: mean, information, offsets' precisions."""
+class PhiLinearisation:
+    """Statistical linear regression of each mobile's phi distance |y - z_k| under the
+    prior N(mu_rel, C_rel) of y - z_k (unscented points): |y - z_k| ~ mean + A (y - z_k -
+    mu_rel) + N(0, omega). Used for a mobile closer to the target than `ratio` x the
+    relative std: there the distance is not differentiable within the uncertainty (a
+    mobile on the target), the exact Jacobian points in an arbitrary direction and a
+    Gauss-Newton fit puts the full row information along it (Example 1 after capture: the
+    target pulled onto the mobile at NEES 30-50; the intercept law in 3-D: the height run
+    away). The regression's slope shrinks and its error variance grows as the mobile
+    nears the target, so the row says what it knows: the target is near the mobile."""
 
-    mu: np.ndarray
-    Lam: np.ndarray
-    bprec: np.ndarray
+    slots: frozenset[int]  # mobile slots linearised
+    A: np.ndarray  # (nslot, m)
+    mean: np.ndarray  # (nslot,)
+    mu_rel: np.ndarray  # (nslot, m)
+    omega: np.ndarray  # (nslot,)
 
     @classmethod
-    def of(cls, mu: np.ndarray, P: np.ndarray, bprec: np.ndarray) -> Prior:
+    def of(cls, layout: StateLayout, mu: np.ndarray, P: np.ndarray, ratio: float
+           ) -> PhiLinearisation:
+        m, ns = layout.m, layout.nslot
+        A, mean = np.zeros((ns, m)), np.zeros(ns)
+        mu_rel, omega = np.zeros((ns, m)), np.zeros(ns)
+        slots = set()
+        for k in range(1, ns):
+            c = k * m
+            mr = mu[:m] - mu[c:c + m]
+            C = P[:m, :m] + P[c:c + m, c:c + m] - P[:m, c:c + m] - P[c:c + m, :m]
+            C = 0.5 * (C + C.T)
+            if float(mr @ mr) >= ratio * ratio * max(float(np.trace(C)), 0.0):
+                continue
+            reg = _regression(mr, C)
+            if reg is None:
+                continue
+            slots.add(k)
+            A[k], mean[k], omega[k] = reg
+            mu_rel[k] = mr
+        return cls(frozenset(slots), A, mean, mu_rel, omega)
+
+
+def _regression(mu: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, float, float] | None:
+    """(slope, mean, error variance) of |X| on X ~ N(mu, C), from unscented points."""
+    m = len(mu)
+    kappa = max(3.0 - m, 0.0)
+    try:
+        Lc = np.linalg.cholesky((m + kappa) * C)
+    except np.linalg.LinAlgError:
+        return None
+    pts = np.vstack([mu, mu + Lc.T, mu - Lc.T])
+    w = np.full(2 * m + 1, 0.5 / (m + kappa))
+    w[0] = kappa / (m + kappa)
+    f = np.sqrt(np.einsum("ij,ij->i", pts, pts))
+    mean = float(w @ f)
+    dx, df = pts - mu, f - mean
+    cov_xf = (w * df) @ dx
+    A = np.linalg.solve(C, cov_xf)
+    omega = max(float(w @ (df * df)) - float(A @ C @ A), 0.0)
+    return A, mean, omega
+
+
+@dataclass(frozen=True, eq=False)
+class Prior:
+    """The Gaussian prior of a fit: mean, covariance, information, the offsets'
+    precisions, and the phi rows' linearisation under it."""
+
+    mu: np.ndarray
+    P: np.ndarray
+    Lam: np.ndarray
+    bprec: np.ndarray
+    phi: PhiLinearisation
+
+    @classmethod
+    def of(cls, layout: StateLayout, mu: np.ndarray, P: np.ndarray, bprec: np.ndarray,
+           phi_ratio: float) -> Prior:
         Lam = np.linalg.inv(P)
-        return cls(mu, 0.5 * (Lam + Lam.T), bprec)
+        return cls(mu, P, 0.5 * (Lam + Lam.T), bprec,
+                   PhiLinearisation.of(layout, mu, P, phi_ratio))
+
+
+    def relinearised(self, layout: StateLayout, x: np.ndarray, C: np.ndarray, ratio: float
+                     ) -> Prior:
+        """The same prior with the phi rows linearised under N(x, C) (a posterior)."""
+        return Prior(self.mu, self.P, self.Lam, self.bprec,
+                     PhiLinearisation.of(layout, x, C, ratio))
 
 
 class MapSolver:
@@ -62,8 +145,9 @@ class MapSolver:
 
     # ------------------------------------------------------------------ geometry
 
-    def geometry(self, rows: Rows, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distances d (n,), unit vectors u (n, m) from receiver to emitter."""
+    def geometry(self, rows: Rows, x: np.ndarray, prior: Prior) -> Geometry:
+        """The rows' distances at x: |emitter - receiver|, or a linearised phi row's
+        regression (prior.phi)."""
         L = self.L
         pos = x[:L.vc].reshape(L.nslot, L.m)
         diff = pos[rows.slot_e] - rows.X
@@ -72,7 +156,19 @@ class MapSolver:
             diff[ph] = pos[0] - pos[rows.slot_r[ph]]
         d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         u = diff / np.maximum(d, 1e-9)[:, None]
-        return d, u
+        lin = np.zeros(len(rows), bool)
+        if not prior.phi.slots or not len(ph):
+            return Geometry(d, u, d, 0.0, lin)
+        scale_d, extra = d.copy(), np.zeros(len(rows))
+        P = prior.phi
+        for i in ph:
+            k = int(rows.slot_r[i])
+            if k in P.slots:
+                lin[i] = True
+                u[i] = P.A[k]
+                d[i] = P.mean[k] + float(P.A[k] @ (diff[i] - P.mu_rel[k]))
+                scale_d[i], extra[i] = P.mean[k], P.omega[k]
+        return Geometry(d, u, scale_d, extra, lin)
 
     def jacobian_e(self, rows: Rows, u: np.ndarray) -> np.ndarray:
         """d e_i / d (state, offsets) for e = r - b - d: (n, nv)."""
@@ -87,49 +183,53 @@ class MapSolver:
 
     def row_variance(self, rows: Rows, u: np.ndarray, C: np.ndarray,
                      Je: np.ndarray | None = None) -> np.ndarray:
-        """Variance of each row's residual from the state (and offset) uncertainty C. A phi
-        row whose target and mobile (nearly) coincide gets the trace of their relative
-        covariance (|y - z| has no direction there)."""
+        """Variance of each row's residual from the state (and offset) uncertainty C."""
         n = C.shape[0]
         J = (self.jacobian_e(rows, u) if Je is None else Je)[:, :n]
-        var = ((J @ C) * J).sum(axis=1)
-        m = self.L.m
-        if len(rows.phi_idx):
-            dg = np.diag(C)
-            ty = float(dg[:m].sum())
-            for i in rows.phi_idx:
-                c = int(rows.slot_r[i]) * m
-                rel = ty + float(dg[c:c + m].sum()) - 2.0 * float(np.trace(C[:m, c:c + m]))
-                var[i] = max(var[i], rel)
-        return var
+        return ((J @ C) * J).sum(axis=1)
 
-    def residuals(self, rows: Rows, x: np.ndarray, b: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(e, d, u) of every row at (x, b)."""
-        d, u = self.geometry(rows, x)
-        return rows.r - b[rows.bcol - self.L.ns] - d, d, u
+    def residuals(self, rows: Rows, x: np.ndarray, b: np.ndarray, prior: Prior
+                  ) -> tuple[np.ndarray, Geometry]:
+        """(e, geometry) of every row at (x, b)."""
+        g = self.geometry(rows, x, prior)
+        return rows.r - b[rows.bcol - self.L.ns] - g.d, g
+
+    def scores(self, rows: Rows, x: np.ndarray, b: np.ndarray, C: np.ndarray,
+               prior: Prior) -> np.ndarray:
+        """Every row's normal score at (x, b) with the state uncertainty C."""
+        e, g = self.residuals(rows, x, b, prior)
+        return self.lik.score(e, g.scale_d, self.row_variance(rows, g.u, C) + g.extra)
+
+    def fit_scores(self, rows: Rows, fit: Fit, C: np.ndarray) -> np.ndarray:
+        """The fitted rows' normal scores with the posterior covariance C."""
+        g = fit.g
+        return self.lik.score(fit.e, g.scale_d,
+                              self.row_variance(rows, g.u, C, fit.Je) + g.extra)
 
     # ------------------------------------------------------------------ offsets at the prediction
 
-    def offsets_gate(self, rows: Rows, d: np.ndarray, var: np.ndarray, keep: np.ndarray,
-                     gate: float) -> tuple[np.ndarray, np.ndarray]:
+    def offsets_gate(self, rows: Rows, prior: Prior, keep: np.ndarray, gate: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
         """Each emitter's offset at the prediction, and every row's normal score there
-        (its variance `var` included): the median over the kept rows of each row's offset
-        if its noise were its median, if that leaves them all within the gate; else the
-        candidate (each row's offset if its noise were its mean, or zero) with the least
-        truncated squared score, refined to the MLE of the rows it puts within the gate."""
+        (the prediction's variance along the row included): the median over the kept
+        rows of each row's offset if its noise were its median, if that leaves them all
+        within the gate; else the candidate (each row's offset if its noise were its mean,
+        or zero) with the least truncated squared score, refined to the MLE of the rows it
+        puts within the gate."""
         lik, ns = self.lik, self.L.ns
-        c0 = rows.r - d
+        g = self.geometry(rows, prior.mu, prior)
+        var = self.row_variance(rows, g.u, prior.P) + g.extra
+        c0, ds = rows.r - g.d, g.scale_d
         b = np.zeros(self.L.nslot)
         groups = [(e_i, np.flatnonzero((rows.emitter == e_i) & keep))
                   for e_i in np.unique(rows.emitter[keep])]
         for e_i, sel in groups:  # each row's offset if its noise were its median
-            b[e_i] = float(np.median(c0[sel] - lik.median(d[sel])))
-        z = lik.score(c0 - b[rows.bcol - ns], d, var)
+            b[e_i] = float(np.median(c0[sel] - lik.median(ds[sel])))
+        z = lik.score(c0 - b[rows.bcol - ns], ds, var)
         for e_i, sel in groups:
             if np.all(np.abs(z[sel]) < gate):
                 continue
-            ce, de, ve = c0[sel], d[sel], var[sel]
+            ce, de, ve = c0[sel], ds[sel], var[sel]
             cand = np.concatenate([ce - lik.mean(de), ce])
             zc = lik.score(ce[None, :] - cand[:, None], de[None, :], ve[None, :])
             cost = np.minimum(zc * zc, gate * gate).sum(axis=1)
@@ -140,7 +240,7 @@ class MapSolver:
                 be = self.offset_mle(ce[inl], de[inl], be)
             b[e_i] = be
             allr = np.flatnonzero(rows.emitter == e_i)
-            z[allr] = lik.score(c0[allr] - be, d[allr], var[allr])
+            z[allr] = lik.score(c0[allr] - be, ds[allr], var[allr])
         return b, z
 
     def offset_mle(self, c: np.ndarray, d: np.ndarray, b: float) -> float:
@@ -167,15 +267,17 @@ class MapSolver:
     # ------------------------------------------------------------------ the fit
 
     def _objective(self, rows: Rows, xs: np.ndarray, b: np.ndarray, prior: Prior
-                   ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                              np.ndarray, np.ndarray]:
-        e, d, u = self.residuals(rows, xs, b)
-        nll, g_e, g_d, h = self.lik.terms(e, d)
+                   ) -> tuple[float, Geometry, np.ndarray, np.ndarray, np.ndarray,
+                              np.ndarray]:
+        e, g = self.residuals(rows, xs, b, prior)
+        nll, g_e, g_d, h = self.lik.terms(e, g.scale_d, g.extra)
+        if g.linear.any():
+            g_d[g.linear] = 0.0  # a linearised row's noise scale is fixed
         dx = xs - prior.mu
         db = b - rows.b_mean
         F = (0.5 * dx @ prior.Lam @ dx + 0.5 * float(np.sum(prior.bprec * db * db))
              + float(nll.sum()))
-        return F, d, u, e, g_e, g_d, h
+        return F, g, e, g_e, g_d, h
 
     def _information(self, Je: np.ndarray, h: np.ndarray, prior: Prior) -> np.ndarray:
         ns = self.L.ns
@@ -188,18 +290,18 @@ class MapSolver:
         """Newton MAP over (state, offsets) from (xs, b); a step shorter than the
         tolerance is taken without a new evaluation (its residuals linearised)."""
         ns = self.L.ns
-        F, d, u, e, g_e, g_d, h = self._objective(rows, xs, b, prior)
+        F, g, e, g_e, g_d, h = self._objective(rows, xs, b, prior)
         Je: np.ndarray | None = None
         H: np.ndarray | None = None
         for _ in range(self.iterations):
-            Je = self.jacobian_e(rows, u)
+            Je = self.jacobian_e(rows, g.u)
             grad = Je.T @ g_e
             if g_d.any():
                 grad[:ns] -= Je[:, :ns].T @ g_d  # d d / d x = -d e / d x on the state
             grad[:ns] += prior.Lam @ (xs - prior.mu)
             grad[ns:] += prior.bprec * (b - rows.b_mean)
             H = self._information(Je, h, prior)
-            step = self._newton_step(rows, H, grad, Je, d, g_d - g_e)
+            step = self._newton_step(rows, H, grad, Je, g, g_d - g_e)
             if step is None:
                 break
             self.newton_iterations += 1
@@ -210,11 +312,11 @@ class MapSolver:
             accepted = self._line_search(rows, prior, xs, b, step, F)
             if accepted is None:
                 break
-            xs, b, (F, d, u, e, g_e, g_d, h) = accepted
+            xs, b, (F, g, e, g_e, g_d, h) = accepted
         if H is None or Je is None:
-            Je = self.jacobian_e(rows, u)
+            Je = self.jacobian_e(rows, g.u)
             H = self._information(Je, h, prior)
-        return Fit(xs, b, H, e, d, u, Je)
+        return Fit(xs, b, H, e, g, Je)
 
     def _line_search(self, rows: Rows, prior: Prior, xs: np.ndarray, b: np.ndarray,
                      step: np.ndarray, F: float) -> tuple | None:
@@ -230,13 +332,13 @@ class MapSolver:
         return None
 
     def _newton_step(self, rows: Rows, H: np.ndarray, grad: np.ndarray, Je: np.ndarray,
-                     d: np.ndarray, coef: np.ndarray) -> np.ndarray | None:
+                     g: Geometry, coef: np.ndarray) -> np.ndarray | None:
         """Newton step with the ranges' curvature sum_i coef_i d^2 d_i / dx^2 added to the
         Gauss-Newton matrix H (coef_i = d nll_i / d d_i), if that stays positive definite;
         else the Gauss-Newton step. d^2 d_i / dx^2 = (S_i^T S_i - D_i^T D_i) / d_i with S_i
         the (emitter - receiver) position selector and D_i = d d_i / dx."""
         nb = self.L.vc
-        w = coef / np.maximum(d, 1e-9)
+        w = np.where(g.linear, 0.0, coef / np.maximum(g.d, 1e-9))
         Jd = Je[:, :nb]  # = -D_i on the positions (the sign cancels in D^T D)
         Sw = (rows.sel.T * w) @ rows.sel  # slots x slots
         K = np.kron(Sw, self._eye_m) - (Jd * w[:, None]).T @ Jd

@@ -16,6 +16,7 @@ from ..kalman import tdoa_fix
 from ..likelihood import likelihood_for
 from ..sdp import SdpTracker
 from .policies import (
+    ConsistencyScale,
     InnovationTest,
     LinkDetector,
     ManeuverAdaptation,
@@ -43,6 +44,7 @@ class RobustFit:
     z: np.ndarray  # every row's normal score at the posterior
     keys: tuple[Link, ...]  # the links of those rows
     used: int  # rows in the fit
+    nis: float | None  # the target's normalised innovation against the prediction
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,6 +82,7 @@ class MapTracker(Estimator):
         self.maneuver = ManeuverAdaptation(S.maneuver_quantile, self.innovation)
         self.restart = RestartPolicy(S.restart_margin)
         self.links = LinkDetector.from_settings(S, setup.min_anchors)
+        self.consistency = ConsistencyScale.from_settings(S)
         self._sdp = SdpTracker(TrackerSetup(
             dimension=setup.dimension, signal_speed=setup.signal_speed,
             epoch_interval=setup.epoch_interval, mobile_ids=setup.mobile_ids,
@@ -103,6 +106,7 @@ class MapTracker(Estimator):
                                          self.settings.initial_mobile_std)
         self._pending = None
         self.links.reset()
+        self.consistency.reset()
         self._prep.reset()
         self._sdp.reset()
 
@@ -160,11 +164,13 @@ class MapTracker(Estimator):
         notes = prep.notes(st.min_anchors)
         rejected = dict(prep.rejected)
         target_usable = prep.usable[st.target]
+        started = False
         if not self.state.has_target and target_usable:
             init = sdp_target if sdp_target is not None else self._tdoa_init(prep)
             if init is not None:
                 self.state.start_target(init, S.initial_position_std, None,
                                         S.initial_velocity_std)
+                started = True
         rows_all = self.rows.build(prep, self.state.has_target and target_usable)
         restarted = False
         fit = self._robust_fit(rows_all, self.state) if len(rows_all) else None
@@ -182,6 +188,10 @@ class MapTracker(Estimator):
             for why, n in fit.rejected.items():
                 count(rejected, why, n)
             self.links.update(fit.keys, fit.z)
+            if restarted or started:
+                self.consistency.restart()
+            elif not fit.suspect:
+                self.consistency.update(fit.nis, self.m)
         clock.stop()
         if self.state.has_target:  # the SDP's own track follows the filter
             self._sdp.set_track(self.state.position, self.state.velocity, self.state.mobiles())
@@ -212,7 +222,7 @@ class MapTracker(Estimator):
             iterations=1 + int(restarted), n_toa=0 if fit is None else fit.used,
             missing=list(prep.missing), solve_s=time.perf_counter() - t0,
             solver_s=solver_s, target=st.target, detail="; ".join(notes),
-            position_cov=s.P[:m, :m].copy() if s.has_target else None,
+            position_cov=self.consistency.value * s.P[:m, :m] if s.has_target else None,
             mobiles_cov=mobiles_cov,
             sdp_position=None if sdp_target is None else np.asarray(sdp_target, float).copy(),
             sdp_mobiles={k: np.asarray(v, float).copy() for k, v in sdp_mobiles.items()},
@@ -254,22 +264,29 @@ class MapTracker(Estimator):
         `state`."""
         mu, P = state.x.copy(), state.P.copy()
         keep, rejected = self.links.leave_out(rows_all)
-        g = self.gate.apply(self.solver, rows_all, mu, P, keep)
+        prior = self._prior(mu, P)
+        g = self.gate.apply(self.solver, rows_all, prior, keep)
         for why, n in g.rejected.items():
             count(rejected, why, n)
         failed = dict(g.failed)
-        prior = Prior.of(mu, P, self._bprec)
         rows = rows_all.take(g.keep)
         fit = self.solver.fit(rows, prior, mu.copy(), g.offsets)
         suspect = False
+        nis0: float | None = None
+        k = self.consistency.value
         if state.has_target and not g.jumped:
-            adapt = self.maneuver.adapt(self.innovation.nis(fit.H, prior.Lam, fit.x, mu, P,
-                                                            rows), P)
+            nis = self.innovation.nis(fit.H, prior.Lam, fit.x, mu, P, rows)
+            nis0 = nis.get(0)
+            adapt = self.maneuver.adapt(nis, P, k)
             suspect |= adapt.lost
             if adapt.P is not None:  # the prior was too sharp: refit from the prediction
                 P = adapt.P
-                prior = Prior.of(mu, P, self._bprec)
+                prior = self._prior(mu, P)
                 fit = self.solver.fit(rows, prior, mu.copy(), g.offsets)
+        if prior.phi.slots:  # the phi rows re-linearised once under the posterior
+            Cp = inverse(fit.H)[:self.layout.ns, :self.layout.ns]
+            prior = prior.relinearised(self.layout, fit.x, Cp, self.settings.phi_linearise_ratio)
+            fit = self.solver.fit(rows, prior, fit.x, fit.b)
         fit, rows, C, z_fit = self._posterior_gate(fit, rows, prior, rejected, failed)
         suspect |= any(self.gate.lost(nf, g.kept.get(e_i, 0)) for e_i, nf in failed.items())
         ns = self.layout.ns
@@ -277,17 +294,18 @@ class MapTracker(Estimator):
         if len(rows) == len(rows_all):
             z_raw = z_fit
         else:  # every row's score at the posterior (the link detector, the inlier count)
-            e_all, d_all, u_all = self.solver.residuals(rows_all, fit.x, fit.b)
-            z_raw = self.solver.lik.score(e_all, d_all,
-                                          self.solver.row_variance(rows_all, u_all, C))
+            z_raw = self.solver.scores(rows_all, fit.x, fit.b, C, prior)
         gate = self.settings.outlier_gate
         if not suspect and len(rows):
             suspect = self.innovation.lost(self.innovation.nis(fit.H, prior.Lam, fit.x, mu,
-                                                               P, rows))
+                                                               P, rows), k)
         return RobustFit(fit.x, 0.5 * (Pn + Pn.T), rejected, suspect,
                          int((np.abs(z_raw) <= gate).sum()),
                          float(np.minimum(z_raw * z_raw, gate ** 2).sum()),
-                         z_raw, rows_all.key, len(rows))
+                         z_raw, rows_all.key, len(rows), nis0)
+
+    def _prior(self, mu: np.ndarray, P: np.ndarray) -> Prior:
+        return Prior.of(self.layout, mu, P, self._bprec, self.settings.phi_linearise_ratio)
 
     def _posterior_gate(self, fit: Fit, rows: Rows, prior: Prior, rejected: dict[str, int],
                         failed: dict[int, int]) -> tuple[Fit, Rows, np.ndarray, np.ndarray]:
@@ -295,8 +313,7 @@ class MapTracker(Estimator):
         dropped = 0
         while True:
             C = inverse(fit.H)
-            z = self.solver.lik.score(fit.e, fit.d,
-                                      self.solver.row_variance(rows, fit.u, C, fit.Je))
+            z = self.solver.fit_scores(rows, fit, C)
             worst = self.posterior_gate.worst(z, rows, dropped)
             if worst is None:
                 return fit, rows, C, z
