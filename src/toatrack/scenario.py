@@ -99,10 +99,17 @@ class Semicircle(_Trajectory, tag="semicircle", frozen=True, kw_only=True):
 
 
 class Waypoints(_Trajectory, tag="waypoints", frozen=True, kw_only=True):
-    """Straight segments through the waypoints at constant speed, then at rest."""
+    """Straight segments through the waypoints at constant speed, then at rest. Optional
+    per-segment `speeds` (speed changes) and per-waypoint `pauses` (stops; a waypoint
+    that goes back the way it came is a reversal)."""
 
     waypoints: Annotated[list[np.ndarray], _doc("points to pass (m); the first is the start",
                                                 min_length=2)]
+    speeds: Annotated[list[Annotated[float, msgspec.Meta(gt=0)]], _doc(
+        "speed of each segment (m/s), one per segment; empty: `speed` on every one")] = []
+    pauses: Annotated[list[Annotated[float, msgspec.Meta(ge=0)]], _doc(
+        "rest at each waypoint (s), one per waypoint (the first: a delayed start); "
+        "empty: none")] = []
 
     @property
     def start(self) -> np.ndarray:
@@ -208,6 +215,15 @@ class NavigationSpec(_Section, frozen=True, kw_only=True):
         gt=0)] = 60.0
 
 
+class RegionSpec(_Section, frozen=True, kw_only=True):
+    """Where the target can plausibly be (a box): trackers check restarts against it.
+    Without it, `TrackerSetup.region` is the anchors' bounding box plus a margin
+    (estimators/base.py, `default_region`)."""
+
+    lower: Annotated[np.ndarray, _doc("lower corner (m), one number per axis")]
+    upper: Annotated[np.ndarray, _doc("upper corner (m), above `lower` on every axis")]
+
+
 class PcrbSpec(_Section, frozen=True, kw_only=True):
     """The posterior Cramer-Rao bound's motion model."""
 
@@ -215,6 +231,49 @@ class PcrbSpec(_Section, frozen=True, kw_only=True):
         Annotated[float, msgspec.Meta(gt=0)] | Literal["kalman"],
         _doc("CV process noise PSD (m^2/s^3) of the bound; \"kalman\": the Kalman "
              "baseline's (tuned) value")] = "kalman"
+
+
+# ------------------------------------------------------------------------------ many targets
+# (issue 18: the multi-target layer, toatrack.multi; one `[target]` stays the default)
+
+
+class TargetEntry(_Section, frozen=True, kw_only=True):
+    """One target of `[[targets]]`: its path, when it emits, whether its TOAs carry its id."""
+
+    path: Annotated[TargetSpec, _doc("its trajectory ([targets.path], as [target])")]
+    period: Annotated[Annotated[float, msgspec.Meta(gt=0)] | None, _doc(
+        "seconds between its emissions, a whole multiple of epoch_interval (default: "
+        "every epoch)")] = None
+    tagged: Annotated[bool, _doc(
+        "its TOAs carry its id (an RTLS tag); false: an anonymous emitter, the paper's "
+        "setting, whose TOAs the tracker must associate")] = True
+    first_epoch: Annotated[int, _doc("epoch of its first emission", ge=0)] = 0
+    last_epoch: Annotated[Annotated[int, msgspec.Meta(ge=0)] | None, _doc(
+        "epoch of its last emission (default: the run's last)")] = None
+
+
+class DetectionSpec(_Section, frozen=True, kw_only=True):
+    """Missed detections and false TOAs per receiver (the multi-target measurement layer)."""
+
+    probability: Annotated[float, _doc(
+        "probability that a receiver hears a target's emission", gt=0, le=1)] = 1.0
+    false_toas: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], _doc(
+        "[min, max] false TOAs per receiver per epoch (uniform integer)", min_length=2,
+        max_length=2)] = msgspec.field(default_factory=lambda: [0, 0])
+    window: Annotated[Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)] | None,
+                      _doc("[lo, hi] (s, from the epoch's nominal time) where false TOAs fall "
+                           "uniformly (default: +-3 emission-time stds, plus the anchors' "
+                           "bounding-box diagonal / c)")] = None
+
+
+class MultiSpec(_Section, frozen=True, kw_only=True):
+    """`[multi]`: the multi-target layer (measurement, scoring, tracker bank)."""
+
+    detection: DetectionSpec = msgspec.field(default_factory=DetectionSpec)
+    gospa_cutoff: Annotated[float, _doc("GOSPA cut-off distance c (m); p = 2, alpha = 2",
+                                        gt=0)] = 5.0
+    tracker: Annotated[dict[str, Any], _doc(
+        "the tracker bank's settings (toatrack.multi.settings.BankSettings)")] = {}
 
 
 class ScenarioFile(_Section, frozen=True, kw_only=True):
@@ -228,7 +287,11 @@ class ScenarioFile(_Section, frozen=True, kw_only=True):
     epoch_interval: Annotated[float, _doc("dT between emissions (s)", gt=0)] = 1.0
     epochs: Annotated[int, _doc("epochs per run", ge=1, le=1_000_000)]
     anchors: AnchorsSpec
-    target: TargetSpec
+    target: Annotated[TargetSpec | None, _doc(
+        "the target's path (one target); or [[targets]]")] = None
+    targets: Annotated[list[TargetEntry], _doc(
+        "several targets ([[targets]], instead of [target])")] = []
+    multi: MultiSpec = msgspec.field(default_factory=MultiSpec)
     mobiles: Annotated[list[MobileSpec], _doc("mobile sensors ([[mobiles]])")] = []
     noise: NoiseSpec
     estimator: Annotated[dict[str, Any], _doc(
@@ -236,6 +299,9 @@ class ScenarioFile(_Section, frozen=True, kw_only=True):
         "[estimator.kalman], ...): see the estimator registry")] = {}
     navigation: NavigationSpec = msgspec.field(default_factory=NavigationSpec)
     pcrb: PcrbSpec = msgspec.field(default_factory=PcrbSpec)
+    region: Annotated[RegionSpec | None, _doc(
+        "the target's plausible region (a box); none: the anchors' bounding box plus a "
+        "margin")] = None
 
 
 # ------------------------------------------------------------------------------ scenario
@@ -281,7 +347,19 @@ class Scenario:
 
     @property
     def target(self) -> TargetSpec:
-        return self.file.target
+        """The path of the (first) target."""
+        return self.file.target if self.file.target is not None else self.file.targets[0].path
+
+    @property
+    def targets(self) -> tuple[TargetEntry, ...]:
+        """Every target ([[targets]], or the one [target], tagged, every epoch)."""
+        if self.file.targets:
+            return tuple(self.file.targets)
+        return (TargetEntry(path=self.target),)
+
+    @property
+    def multi(self) -> MultiSpec:
+        return self.file.multi
 
     @property
     def noise(self) -> NoiseSpec:
@@ -294,6 +372,10 @@ class Scenario:
     @property
     def pcrb(self) -> PcrbSpec:
         return self.file.pcrb
+
+    @property
+    def region(self) -> RegionSpec | None:
+        return self.file.region
 
     @property
     def mobiles(self) -> tuple[MobileSpec, ...]:
@@ -548,19 +630,12 @@ def _check_geometry(f: ScenarioFile, source: str) -> None:
     if active < dim + 1:
         raise ScenarioError("anchors.disabled", f"leaves {active} anchors, need >= {dim + 1}",
                             source)
-    t = f.target
-    if isinstance(t, Waypoints):
-        for i, p in enumerate(t.waypoints):
-            _vec(p, dim, f"target.waypoints[{i}]", source)
-    else:
-        _vec(t.start, dim, "target.start", source)
-    if isinstance(t, Semicircle):
-        _vec(t.center, dim, "target.center", source)
-        if np.linalg.norm((t.start - t.center)[:2]) <= 0:
-            raise ScenarioError("target.center", "must differ from start in x or y (the "
-                                "radius in the horizontal plane would be zero)", source)
+    for name, t in _target_paths(f, source):
+        _check_path(t, dim, name, source)
     for k, m in enumerate(f.mobiles):
         _vec(m.start, dim, f"mobiles[{k}].start", source)
+    if f.region is not None:
+        _check_region(f.region, dim, source)
     if f.navigation.law == "intercept" and f.navigation.mode != "capture":
         raise ScenarioError("navigation.law", "\"intercept\" is a capture law: it needs "
                             "mode = \"capture\" (keep-distance uses the cubic law)", source)
@@ -576,6 +651,64 @@ def _check_geometry(f: ScenarioFile, source: str) -> None:
             if getattr(n, key) is not None:
                 raise ScenarioError(f"noise.{key}", f"only with model = \"paper\" (this "
                                     f"scenario's model is {n.model!r})", source)
+
+
+def _check_waypoint_lists(t: Waypoints, name: str, source: str) -> None:
+    """`speeds` has one entry per segment and `pauses` one per waypoint (or none)."""
+    n = len(t.waypoints)
+    if t.speeds and len(t.speeds) != n - 1:
+        raise ScenarioError(f"{name}.speeds", f"must be a list of {n - 1} speeds (one per "
+                            f"segment), got {len(t.speeds)}", source)
+    if t.pauses and len(t.pauses) != n:
+        raise ScenarioError(f"{name}.pauses", f"must be a list of {n} durations (one per "
+                            f"waypoint), got {len(t.pauses)}", source)
+
+
+def _check_region(r: RegionSpec, dim: int, source: str) -> None:
+    """Both corners of `dimension` numbers, lower below upper on every axis."""
+    _vec(r.lower, dim, "region.lower", source)
+    _vec(r.upper, dim, "region.upper", source)
+    if not np.all(r.upper > r.lower):
+        raise ScenarioError("region.upper", f"must be above region.lower on every axis "
+                            f"({r.lower.tolist()} .. {r.upper.tolist()})", source)
+
+
+def _check_path(t: TargetSpec, dim: int, name: str, source: str) -> None:
+    if isinstance(t, Waypoints):
+        for i, p in enumerate(t.waypoints):
+            _vec(p, dim, f"{name}.waypoints[{i}]", source)
+        _check_waypoint_lists(t, name, source)
+    else:
+        _vec(t.start, dim, f"{name}.start", source)
+    if isinstance(t, Semicircle):
+        _vec(t.center, dim, f"{name}.center", source)
+        if np.linalg.norm((t.start - t.center)[:2]) <= 0:
+            raise ScenarioError(f"{name}.center", "must differ from start in x or y (the "
+                                "radius in the horizontal plane would be zero)", source)
+
+
+def _target_paths(f: ScenarioFile, source: str) -> list[tuple[str, TargetSpec]]:
+    """[target] or [[targets]] (exactly one of them), each entry's timing checked."""
+    w = f.multi.detection.window
+    if w is not None and not w[0] < w[1]:
+        raise ScenarioError("multi.detection.window", "must be [lo, hi] with lo < hi", source)
+    fa = f.multi.detection.false_toas
+    if fa[0] > fa[1]:
+        raise ScenarioError("multi.detection.false_toas", "must be [min, max], min <= max",
+                            source)
+    if (f.target is None) == (not f.targets):
+        raise ScenarioError("target", "give either [target] or [[targets]]" if f.target is
+                            None else "[target] and [[targets]] both given: keep one", source)
+    if f.target is not None:
+        return [("target", f.target)]
+    for k, e in enumerate(f.targets):
+        if e.period is not None and abs(e.period / f.epoch_interval
+                                        - round(e.period / f.epoch_interval)) > 1e-9:
+            raise ScenarioError(f"targets[{k}].period", "must be a whole multiple of "
+                                f"epoch_interval ({f.epoch_interval})", source)
+        if e.last_epoch is not None and e.last_epoch < e.first_epoch:
+            raise ScenarioError(f"targets[{k}].last_epoch", "is before first_epoch", source)
+    return [(f"targets[{k}].path", e.path) for k, e in enumerate(f.targets)]
 
 
 def _estimator_section(f: ScenarioFile, source: str) -> Any:

@@ -7,10 +7,11 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
 from ...model import EpochData, Estimate
-from ..base import Estimator, TrackerSetup, epoch_status
+from ..base import Estimator, TrackerSetup, TrackState, array, epoch_status, mat, vec
 from ..epoch import EpochPreparer, PreparedEpoch
 from ..kalman import tdoa_fix
 from ..likelihood import likelihood_for
@@ -130,6 +131,53 @@ class MapTracker(Estimator):
     def flagged_links(self) -> set[Link]:
         """(receiver, emitter) links the detector currently leaves out."""
         return set(self.links.flagged)
+
+    def export_state(self) -> TrackState:
+        """The track after the last step; `extra` holds the whole state (so a resume is
+        exact): x, P, the link detector's averages and flags, the SDP anchor's track."""
+        s, L = self.state, self.layout
+        idx = L.target_block
+        last = self._prep.last_epoch
+        on = s.has_target
+        return TrackState(
+            epoch=-1 if last is None else last, target=self.setup.target, estimator=self.name,
+            position=vec(s.position) if on else None, velocity=vec(s.velocity) if on else None,
+            covariance=mat(s.P[np.ix_(idx, idx)]) if on else None,
+            mobiles={mid: vec(s.mobile(k)) for k, mid in enumerate(self.mids)},
+            mobiles_cov={mid: mat(s.mobile_cov(k)) for k, mid in enumerate(self.mids)},
+            extra={"x": vec(s.x), "P": mat(s.P), "has_target": on,
+                   "links": [[r, e, float(v)] for (r, e), v in self.links.average.items()],
+                   "flagged": sorted([r, e] for r, e in self.links.flagged),
+                   "sdp": msgspec.structs.asdict(self._sdp.export_state())})
+
+    def resume(self, state: TrackState) -> None:
+        """Go on from `state`: exactly from a map state (its `extra`), else from the
+        generic part (position, velocity, covariance, mobiles; the rest as at a start)."""
+        L, S, ex, m = self.layout, self.settings, state.extra, self.m
+        s = self.state
+        if state.estimator == self.name and "x" in ex:
+            x, P = array(ex["x"], (L.ns,)), array(ex["P"], (L.ns, L.ns))
+            average = {(str(r), str(e)): float(v) for r, e, v in ex.get("links", [])}
+            flagged = {(str(r), str(e)) for r, e in ex.get("flagged", [])}
+            self._sdp.resume(msgspec.convert(ex["sdp"], TrackState))
+            s.x, s.P, s.has_target = x, P, bool(ex["has_target"])
+            self.links.average, self.links.flagged = average, flagged
+        else:
+            for k, mid in enumerate(self.mids):
+                sl = L.slot(k + 1)
+                if mid in state.mobiles:
+                    s.x[sl] = array(state.mobiles[mid], (m,))
+                if mid in state.mobiles_cov:
+                    s.P[sl, sl] = array(state.mobiles_cov[mid], (m, m))
+            if state.position is not None:
+                v = None if state.velocity is None else array(state.velocity, (m,))
+                s.start_target(array(state.position, (m,)), S.initial_position_std, v,
+                               S.initial_velocity_std)
+                if state.covariance is not None:
+                    idx = L.target_block
+                    s.P[np.ix_(idx, idx)] = array(state.covariance, (2 * m, 2 * m))
+            self._sdp.resume(state)
+        self._prep.resume(state.epoch)
 
     def start_track(self, position: np.ndarray, position_std: float = 0.5,
                     velocity: np.ndarray | None = None,
