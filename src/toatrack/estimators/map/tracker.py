@@ -134,7 +134,9 @@ class MapTracker(Estimator):
 
     def export_state(self) -> TrackState:
         """The track after the last step; `extra` holds the whole state (so a resume is
-        exact): x, P, the link detector's averages and flags, the SDP anchor's track."""
+        exact): x, P, the link detector's averages and flags, the consistency scale, the
+        SDP anchor's track. `covariance` is the reported one (the filter's times the
+        consistency scale, as position_cov)."""
         s, L = self.state, self.layout
         idx = L.target_block
         last = self._prep.last_epoch
@@ -142,12 +144,13 @@ class MapTracker(Estimator):
         return TrackState(
             epoch=-1 if last is None else last, target=self.setup.target, estimator=self.name,
             position=vec(s.position) if on else None, velocity=vec(s.velocity) if on else None,
-            covariance=mat(s.P[np.ix_(idx, idx)]) if on else None,
+            covariance=mat(self.consistency.value * s.P[np.ix_(idx, idx)]) if on else None,
             mobiles={mid: vec(s.mobile(k)) for k, mid in enumerate(self.mids)},
             mobiles_cov={mid: mat(s.mobile_cov(k)) for k, mid in enumerate(self.mids)},
             extra={"x": vec(s.x), "P": mat(s.P), "has_target": on,
                    "links": [[r, e, float(v)] for (r, e), v in self.links.average.items()],
                    "flagged": sorted([r, e] for r, e in self.links.flagged),
+                   "consistency": [self.consistency.value, self.consistency.samples],
                    "sdp": msgspec.structs.asdict(self._sdp.export_state())})
 
     def resume(self, state: TrackState) -> None:
@@ -162,6 +165,11 @@ class MapTracker(Estimator):
             self._sdp.resume(msgspec.convert(ex["sdp"], TrackState))
             s.x, s.P, s.has_target = x, P, bool(ex["has_target"])
             self.links.average, self.links.flagged = average, flagged
+            if "consistency" in ex:
+                k, n = ex["consistency"]
+                self.consistency.value, self.consistency.samples = float(k), int(n)
+            else:
+                self.consistency.restart()
         else:
             for k, mid in enumerate(self.mids):
                 sl = L.slot(k + 1)
@@ -177,6 +185,7 @@ class MapTracker(Estimator):
                     idx = L.target_block
                     s.P[np.ix_(idx, idx)] = array(state.covariance, (2 * m, 2 * m))
             self._sdp.resume(state)
+            self.consistency.restart()  # another estimator's covariance: start again
         self._prep.resume(state.epoch)
 
     def start_track(self, position: np.ndarray, position_std: float = 0.5,
