@@ -310,3 +310,51 @@ def test_every_attribute_exists_before_the_first_step():
     held = set(vars(est))
     open_loop(sc, est, 4)
     assert set(vars(est)) == held, set(vars(est)) ^ held
+
+
+# --------------------------------------------------------------------------- calibration (issue 14)
+
+
+def _generated(family, seed, epochs, *overrides):
+    from toatrack.scenes import TUNING_SEEDS, generate
+
+    assert seed in TUNING_SEEDS  # calibration is tested on tuning seeds only
+    sc = generate(family, seed).with_overrides([f"epochs={epochs}", *overrides])
+    return resolve_study(sc, ["map"])
+
+
+def test_reported_covariance_is_scaled_to_the_innovations_on_paper_noise():
+    """Issue 14: on generated open-field tuning scene 0 (14 anchors, paper noise, 40
+    epochs) the curvature's covariance under-stated the errors: target NEES mean 13.6 and
+    15.9 on runs 0-1 (dim 2). The consistency scale (running NIS / dim of the target's
+    innovation) brings it to measured 3.7 and 8.3; asserted: the mean over both runs below
+    3.5 x dim (was 7.4 x dim), and the RMSE no worse than measured before (0.40, 0.31 m)."""
+    sc = _generated("open-field", 0, 40)
+    nees, rmse = [], []
+    for r in range(2):
+        tr = simulate_run(sc, "map", seed=sc.seed + r)
+        e = tr.target_sq_err
+        covs = [o.position_cov for o in tr.estimates]
+        err = np.asarray(tr.est_target) - np.asarray(tr.truth_target)
+        nees.append(np.mean([v @ np.linalg.solve(C, v) for v, C in zip(err, covs, strict=True)]))
+        rmse.append(float(np.sqrt(np.mean(e))))
+    assert np.mean(nees) < 3.5 * sc.dimension, nees
+    assert rmse[0] < 0.45 and rmse[1] < 0.35, rmse
+
+
+def test_reported_covariance_keeps_the_fixed_link_bias_floor():
+    """A UWB link's bias is drawn once per run; the likelihood takes it as white noise, so
+    the filter's covariance shrinks with every epoch while the bias does not average out.
+    On the NLOS-free corridor tuning scene 1 with bias_std 0.15 m, the reported position
+    covariance stays above bias_std^2 (U^T U)^-1 of the anchors heard (U their unit vectors
+    to the estimate) at every epoch; before, it fell below it within a few epochs."""
+    sc = _generated("corridor", 1, 25, "noise.uwb.bias_std=0.15")
+    anchors = np.asarray(sc.anchors, float)
+    tr = simulate_run(sc, "map", seed=sc.seed)
+    m = sc.dimension
+    for j, o in enumerate(tr.estimates):
+        U = np.asarray(tr.est_target[j])[None, :m] - anchors
+        U /= np.linalg.norm(U, axis=1)[:, None]
+        floor = 0.15 ** 2 * np.linalg.inv(U.T @ U)
+        low = np.linalg.eigvalsh(o.position_cov - floor).min()
+        assert low > -0.05 * np.linalg.eigvalsh(floor).min(), (j, low)

@@ -162,8 +162,11 @@ class ConsistencyScale:
     @classmethod
     def from_settings(cls, S: MapSettings) -> ConsistencyScale:
         on = S.consistency_memory > 0
+        # never below 1: on the UWB families (per-link biases the innovation cannot see)
+        # a scale under 1 made the reported covariance sharper still (tuning seeds 0-1:
+        # NEES/dim 3.0 -> 5.1 on hall3d with a floor of 0.5)
         return cls(S.consistency_memory, S.consistency_start if on else 1.0,
-                   0.5 if on else 1.0, 50.0 if on else 1.0, S.innovation_gate ** 2)
+                   1.0, 50.0 if on else 1.0, S.innovation_gate ** 2)
 
     def reset(self) -> None:
         self.value = self.start

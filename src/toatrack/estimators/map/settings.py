@@ -52,6 +52,10 @@ class MapSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_on
     consistency_start: Annotated[float, _M(ge=1, description=(
         "reported covariance: the consistency scale of a fresh or restarted track (its "
         "one-epoch fix's curvature is the least trusted); counts as one innovation"))] = 3.0
+    bias_floor: Annotated[bool, _M(description=(
+        "reported covariance: add the position error a UWB link's fixed per-run bias "
+        "(noise.uwb.bias_std) leaves however long the track averages, bias_std^2 "
+        "(U^T U)^-1 over the heard anchors' unit vectors U"))] = True
     iterations: Annotated[int, _M(ge=1, le=100, description=(
         "Gauss-Newton iterations per fit at most"))] = 12
     tolerance: Annotated[float, _M(gt=0, description=(

@@ -84,6 +84,13 @@ class MapTracker(Estimator):
         self.restart = RestartPolicy(S.restart_margin)
         self.links = LinkDetector.from_settings(S, setup.min_anchors)
         self.consistency = ConsistencyScale.from_settings(S)
+        self._bias_var = 0.0
+        if S.bias_floor and setup.noise is not None and setup.noise.model == "uwb":
+            from ...noise_models import UwbNoise
+
+            uwb = setup.noise.uwb if setup.noise.uwb is not None else UwbNoise()
+            self._bias_var = float(uwb.bias_std) ** 2
+        self._floor: np.ndarray | None = None
         self._sdp = SdpTracker(TrackerSetup(
             dimension=setup.dimension, signal_speed=setup.signal_speed,
             epoch_interval=setup.epoch_interval, mobile_ids=setup.mobile_ids,
@@ -135,16 +142,15 @@ class MapTracker(Estimator):
     def export_state(self) -> TrackState:
         """The track after the last step; `extra` holds the whole state (so a resume is
         exact): x, P, the link detector's averages and flags, the consistency scale, the
-        SDP anchor's track. `covariance` is the reported one (the filter's times the
-        consistency scale, as position_cov)."""
-        s, L = self.state, self.layout
-        idx = L.target_block
+        SDP anchor's track. `covariance` is the reported one (as position_cov: the
+        filter's times the consistency scale, plus the bias floor)."""
+        s = self.state
         last = self._prep.last_epoch
         on = s.has_target
         return TrackState(
             epoch=-1 if last is None else last, target=self.setup.target, estimator=self.name,
             position=vec(s.position) if on else None, velocity=vec(s.velocity) if on else None,
-            covariance=mat(self.consistency.value * s.P[np.ix_(idx, idx)]) if on else None,
+            covariance=mat(self._reported_cov()) if on else None,
             mobiles={mid: vec(s.mobile(k)) for k, mid in enumerate(self.mids)},
             mobiles_cov={mid: mat(s.mobile_cov(k)) for k, mid in enumerate(self.mids)},
             extra={"x": vec(s.x), "P": mat(s.P), "has_target": on,
@@ -252,6 +258,7 @@ class MapTracker(Estimator):
         clock.stop()
         if self.state.has_target:  # the SDP's own track follows the filter
             self._sdp.set_track(self.state.position, self.state.velocity, self.state.mobiles())
+        self._update_floor(rows_all)
         return self._estimate(data, prep, fit, rejected, notes, restarted, t0, solver_s,
                               sdp_target, sdp_mobiles)
 
@@ -279,7 +286,7 @@ class MapTracker(Estimator):
             iterations=1 + int(restarted), n_toa=0 if fit is None else fit.used,
             missing=list(prep.missing), solve_s=time.perf_counter() - t0,
             solver_s=solver_s, target=st.target, detail="; ".join(notes),
-            position_cov=self.consistency.value * s.P[:m, :m] if s.has_target else None,
+            position_cov=self._reported_cov()[:m, :m] if s.has_target else None,
             mobiles_cov=mobiles_cov,
             sdp_position=None if sdp_target is None else np.asarray(sdp_target, float).copy(),
             sdp_mobiles={k: np.asarray(v, float).copy() for k, v in sdp_mobiles.items()},
@@ -360,6 +367,34 @@ class MapTracker(Estimator):
                          int((np.abs(z_raw) <= gate).sum()),
                          float(np.minimum(z_raw * z_raw, gate ** 2).sum()),
                          z_raw, rows_all.key, len(rows), nis0)
+
+    def _reported_cov(self) -> np.ndarray:
+        """The target's [y, v] covariance as reported: the filter's times the consistency
+        scale, plus the bias floor on the position (_update_floor)."""
+        idx = self.layout.target_block
+        C = self.consistency.value * self.state.P[np.ix_(idx, idx)]
+        if self._floor is not None:
+            m = self.m
+            C[:m, :m] += self._floor
+        return C
+
+    def _update_floor(self, rows: Rows) -> None:
+        """The position error the links' fixed biases leave: the likelihood takes a UWB
+        link's per-run bias as white noise, so the filter averages it down with time; it
+        does not average out. bias_std^2 (U^T U)^-1 over the unit vectors U from the
+        anchors heard to the track (None: no UWB bias, or too few anchors)."""
+        self._floor = None
+        s, m = self.state, self.m
+        if self._bias_var <= 0 or not s.has_target or not len(rows):
+            return
+        sel = (rows.emitter == 0) & ~rows.phi
+        if int(sel.sum()) < m:
+            return
+        U = s.position[None, :] - rows.X[sel]
+        U = U / np.maximum(np.linalg.norm(U, axis=1), 1e-9)[:, None]
+        G = U.T @ U
+        if np.linalg.cond(G) < 1e8:
+            self._floor = self._bias_var * np.linalg.inv(G)
 
     def _prior(self, mu: np.ndarray, P: np.ndarray) -> Prior:
         return Prior.of(self.layout, mu, P, self._bprec, self.settings.phi_linearise_ratio)
