@@ -19,10 +19,10 @@ noise as the offline simulator.
   comes from and how the dataset's TDOA statistics were mapped onto single links.
 
 Per-TOA Fisher information (for the PCRB) is `model.toa_information(distances)`: an
-(N, 2, 2) array over (d, t0), the same form as `pcrb.FisherTable` (so it can be passed as
-`pcrb.measurement_information(..., table=model.toa_information)`), or None where no bound
+(N, 2, 2) array over (d, t0), the same form as `noise_info.FisherTable` (so it can be
+passed as `pcrb.measurement_information(..., table=model.toa_information)`), or None where no bound
 exists (`model.bound_note()` says why):
-  * paper, half-normal: pcrb's exact skew-normal quadrature; paper, uniform: None (hard
+  * paper, half-normal: noise_info's exact skew-normal quadrature; paper, uniform: None (hard
     edges that move with d and t0).
   * uwb: the error does not depend on d, so both scores are -g'(e) and the matrix is
     I [[1, 1], [1, 1]] with I the location information of the jitter: gaussian 1/s^2,
@@ -186,16 +186,17 @@ class PaperNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                 f"({self.sensing_db:g} dB), {self.distribution}")
 
     def toa_information(self, distances) -> np.ndarray | None:
-        """Exact per-TOA information over (d, t0) from pcrb's skew-normal quadrature; None
+        """Exact per-TOA information over (d, t0) from noise_info's skew-normal quadrature; None
         for uniform noise (hard edges that move with d and t0: no Fisher information)."""
         if self.distribution == "uniform":
             return None
-        from . import pcrb  # lazy: pcrb imports the estimators
+        from . import noise_info  # lazy: a service start must not pay for scipy
         d = np.atleast_1d(np.asarray(distances, dtype=float))
         if d.size <= 16:  # a few distances: direct quadrature beats building a table
-            return np.array([pcrb.toa_information_exact(float(x), self.sigma_p, self.sigma_s)
+            return np.array([noise_info.toa_information_exact(float(x), self.sigma_p,
+                                                              self.sigma_s)
                              for x in d.ravel()]).reshape(d.shape + (2, 2))
-        table = pcrb.fisher_table(self.sigma_p, self.sigma_s, float(np.max(d, initial=1.0)))
+        table = noise_info.fisher_table(self.sigma_p, self.sigma_s, float(np.max(d, initial=1.0)))
         return table(d)
 
     def bound_note(self) -> str:
@@ -252,10 +253,10 @@ DEFAULT_MATERIALS: tuple[Material, ...] = (
     Material("cardboard", 1.0, 0.0, 0.0),
     Material("foam", 1.0, 0.0, 0.0),
     Material("plastic", 1.0, 0.0, 0.08),
-    Material("wooden-cabinet", 1.0, 0.0, 0.20),
+    Material("wooden-cabinet", 1.0, 0.0, 0.20, 0.042, 0.065),
     Material("wooden-shelf", 1.0, 0.04, 0.41),
     Material("metal", 1.0, 0.19, 0.59, 0.048, 0.125, 0.007, 3.6, 0.25),
-    Material("metal-blocked", 0.0, 3.95, 3.95, 0.048, 0.125),
+    Material("metal-blocked", 0.0, 3.95, 3.95, 0.081, 0.081),
 )
 
 
@@ -298,10 +299,13 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                   + reflection jump (metal episodes) + glitch offset + scripted offsets
 
     Defaults are per-link numbers derived from issue 11's fit of the UTIL static tests
-    (IJRR 2024, see the module docstring). The raw data could not be re-read here (the
-    release archive is not in the repository snapshot), so these are the issue's numbers
-    mapped to links, checked for internal consistency; `scripts/fit_uwb_noise.py` refits
-    them from a local copy. TDOA -> link mapping (tdoa12 = d2 - d1, links independent):
+    (IJRR 2024, see the module docstring), mapped to links as below; on 2026-12-22 they
+    were refit from the tests themselves (`scripts/fit_uwb_noise.py DATA --bootstrap 60`,
+    docs/noise-models.md "Refit on the static tests") and the values that differed beyond
+    their bootstrap uncertainty changed: jitter_dof 7 -> 5.4 (the refit TDOA t has nu =
+    7.66, not 10), mixture_tail_weight 0.02 -> 0.036, glitch_max_run 6 -> 2,
+    stale_probability 0.30 -> 0.29, and two materials' jitter. The derivation below is
+    the first one's, with its numbers. TDOA -> link mapping (tdoa12 = d2 - d1, links independent):
       * jitter: TDOA variance is twice a link's: jitter_std = 0.050 / sqrt(2) = 0.0354 m.
         Excess kurtosis halves in a difference of two iid links, so a link's is twice the
         TDOA's: the TDOA Student-t nu = 10 (excess 6/(nu-4) = 1) becomes nu = 7 per link,
@@ -342,9 +346,9 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     jitter_std: Annotated[float, _meta(
         "per-link LOS jitter std (m): TDOA 0.050 / sqrt 2", gt=0.0)] = 0.0354
     jitter_dof: Annotated[float, _meta(
-        "student-t degrees of freedom per link (TDOA nu = 10 -> 7)", gt=2.0)] = 7.0
+        "student-t degrees of freedom per link (static-test refit 5.35 +- 0.38)", gt=2.0)] = 5.4
     mixture_tail_weight: Annotated[float, _meta(
-        "gaussian-mixture: weight of the wide component per link", ge=0.0, lt=1.0)] = 0.02
+        "gaussian-mixture: weight of the wide component per link", ge=0.0, lt=1.0)] = 0.036
     mixture_tail_ratio: Annotated[float, _meta(
         "gaussian-mixture: wide std / narrow std per link", ge=1.0)] = 3.0
     bias_std: Annotated[float, _meta(
@@ -364,7 +368,7 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         "fraction of a link's samples inside glitch runs (TDOA 3.8e-5 / 2)",
         ge=0.0, le=0.5)] = 1.9e-5
     glitch_max_run: Annotated[int, _meta(
-        "glitch runs last 1..glitch_max_run epochs, uniformly", ge=1, le=_BLOCK)] = 6
+        "glitch runs last 1..glitch_max_run epochs, uniformly", ge=1, le=_BLOCK)] = 2
     glitch_median: Annotated[float, _meta(
         "median glitch magnitude (m); the offset is -magnitude", gt=0.0)] = 51.4
     glitch_log_std: Annotated[float, _meta(
@@ -372,7 +376,7 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         ge=0.0)] = 1.0
     stale_probability: Annotated[float, _meta(
         "probability that a sample repeats the previous epoch's error", ge=0.0,
-        lt=1.0)] = 0.30
+        lt=1.0)] = 0.29
     stale_scope: Annotated[Literal["emission", "link"], _meta(
         "emission: all receivers of a stale emission repeat (the dataset's records); "
         "link: each link on its own")] = "emission"

@@ -23,7 +23,7 @@ from ... import messages, transport
 from ...estimators.base import TrackState
 from ...model import STATUS_OK, TARGET_ID
 from ...scenario import Scenario
-from ..state import fetch
+from ..state import data_publisher, fetch
 from .assembler import HOLD_EPOCHS, ClosedEpoch, EpochAssembler
 from .clock import FusionClock
 from .core import FusionCore, state_of_estimate
@@ -146,9 +146,12 @@ class FusionNode:
         self.startup: dict = {}  # where the start went (StartTimes.summary)
         self._stalls_seen = 0
         self._subs: list[Any] = []
-        self.est_pub = svc.session.declare_publisher(
-            svc.keys.estimate(target), encoding=messages.ENCODINGS[messages.ESTIMATE],
-            congestion_control=transport.RELIABLE_CC)
+        # the estimates with a cache (services/state.py: zenoh.ext): a restarted recorder
+        # or a late observer takes the ones it missed; the track state needs none (the
+        # run's store keeps it, and no cache outlives its publisher)
+        self.est_pub = data_publisher(svc.session, svc.keys.estimate(target),
+                                      messages.ENCODINGS[messages.ESTIMATE],
+                                      transport.RELIABLE_CC)
         self.state_pub = svc.session.declare_publisher(
             svc.keys.state(target), encoding=messages.ENCODINGS[messages.STATE])
 
@@ -437,7 +440,7 @@ class FusionNode:
                                                     for k, v in self.startup.items()))
 
     def close(self) -> None:
-        for s in self._subs:
+        for s in [*self._subs, self.est_pub]:
             try:
                 s.undeclare()
             except Exception:

@@ -5,7 +5,8 @@ Callbacks only enqueue (a bounded inbox, counted when full; a flood on one key i
 per-key rate limits first); the main thread logs (RecorderCore), so the .rrd is closed
 (complete) from one place after a normal end, SIGTERM or Ctrl-C. It goes ready before it
 imports Rerun (its inbox takes the run's messages meanwhile). A restarted recorder
-continues the recording in a new segment file. A full disk or another write error ends it
+continues the recording in a new segment file, and takes the epochs it was down for from
+the publishers' caches (zenoh.ext history). A full disk or another write error ends it
 with one line and exit status 74 (the runner does not restart it). The callbacks also keep
 the run's recent state (services/state.py), served to services restarted mid-run (a
 mobile's last position, fusion's track and missed samples). The run's length comes from
@@ -14,23 +15,26 @@ the target (its health reply): --epochs only sets the default until the target a
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 import zenoh
 
 from ... import messages, transport
 from ...recording.viewer import DEFAULT_VIEWER_PORT, viewer_url_arg
 from .. import base_parser, load
-from ..state import RecentStore, served_keys
+from ..state import RecentStore, history_subscriber, served_keys
 from .core import INBOX_SIZE, RecorderCore
-from .limits import PER_EPOCH, KeyRates
+from .limits import PER_EPOCH, Handoff, KeyRates
 from .storage import EXIT_STORAGE, RESERVE_BYTES, StorageError
 
 POLL_S = 0.5  # health of fusion and the target, and the segment's state into the file
+DRAIN_S = 0.25  # the longest a loop round spends on the inbox (a burst waits its turn)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -81,8 +85,20 @@ def rate_limited(cb: Callable[[zenoh.Sample], None], rates: KeyRates | None,
     return callback
 
 
-def _fail(svc: transport.Service, err: StorageError, core: RecorderCore | None) -> int:
-    """The one line of a storage fault, and the exit status the runner does not restart."""
+class Fault(SystemExit):
+    """A storage fault's one line, logged once the session is closed (main). A SystemExit,
+    so that leaving the service's block with it is a planned stop (transport.Service)."""
+
+    def __init__(self, line: str) -> None:
+        super().__init__(EXIT_STORAGE)
+        self.line = line
+
+
+def _fail(svc: transport.Service, err: StorageError, core: RecorderCore | None) -> NoReturn:
+    """The one line of a storage fault (raised as Fault: main logs it after closing the
+    session, so that it is the recorder's last line, the one the runner reports; Zenoh
+    logs errors of its own while a session closes), and the exit status the runner does
+    not restart."""
     where = ""
     if core is not None and core.finished:
         last = core.last_recorded_epoch
@@ -90,11 +106,18 @@ def _fail(svc: transport.Service, err: StorageError, core: RecorderCore | None) 
                  else ": nothing recorded")
         where += ("; " + ", ".join(core.unwritten) + " not written" if core.unwritten
                   else "; summary.json written")
-    svc.log.error("recording stopped: %s%s", err.line(), where)
-    return EXIT_STORAGE
+    raise Fault(f"recording stopped: {err.line()}{where}")
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except Fault as fault:
+        logging.getLogger("toatrack.recorder").error("%s", fault.line)
+        return EXIT_STORAGE
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     sc = load(args)
     with transport.Service("recorder", args.id, args,
@@ -113,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
                        "connect": args.viewer_url})
         core.rates = KeyRates.per_epoch(epoch_wall_s, args.rate_limit)
         svc.on_stop.append(lambda: setattr(core, "stopping_all", True))
+        # started mid-run (a restart): the epoch window starts at the run's epoch before the
+        # first message is offered (it would refuse them as far ahead of epoch 0)
+        core.summary.latest = max(core.summary.latest, svc.run_epoch(timeout=1.0))
         subs = _declare(svc, core, sc.dimension)
         try:
             core.open()  # Rerun, after going ready: the inbox holds what arrives meanwhile
@@ -124,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
     """The subscribers, the store's queryables and the health reply: the recorder is ready."""
-    store = RecentStore()  # the run's recent state, for services restarted mid-run
+    # the run's recent state no publisher's cache outlives, for services restarted mid-run
+    store = RecentStore(prefix=svc.keys.prefix)
 
     def on_msg(msg: messages.Message, sample: zenoh.Sample) -> None:
         core.offer(msg)  # raises for an epoch out of the window: counted by receive
@@ -139,14 +166,23 @@ def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
     def on_alive(sample: zenoh.Sample) -> None:
         core.offer_liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-    received = rate_limited(transport.receive(svc, "*", dim, on_msg), core.rates, svc.counters)
-    subs: list = [svc.session.declare_subscriber(svc.keys.all(), received),
+    # decoded off Zenoh's threads (limits.Handoff); the rate limits apply before queueing
+    handoff = Handoff(transport.receive(svc, "*", dim, on_msg), core.inbox.maxsize,
+                      lambda s: core.dropped_undecoded(str(s.key_expr)))
+    received = rate_limited(handoff, core.rates, svc.counters)
+    # with the publishers' history: a restarted recorder takes the epochs it was down for
+    # (what an earlier segment holds is left out: RecorderCore.handle), a stalled one the
+    # samples it missed (services/state.py)
+    subs: list = [history_subscriber(svc.session, svc.keys.all(), received,
+                                     max_age_s=core.history_age()),
                   svc.session.liveliness().declare_subscriber(svc.keys.health_all(), on_alive,
                                                               history=True)]
     subs += [svc.session.declare_queryable(k, on_state_query) for k in served_keys(svc.keys)]
+    subs.append(handoff)  # closed after the subscribers: what they queued is offered
     svc.ready(lambda: {"estimates": len(core.summary.estimates),
                        "last_estimate": max(core.summary.estimates, default=-1),
-                       "segment": core.state.index, "inbox": core.inbox.qsize(),
+                       "segment": core.state.index, "inbox": core.inbox.qsize() + handoff.pending(),
+                       "looping": core.looping,
                        "dropped": dict(core.state.dropped),
                        "rate_limited": sum(core.rates.snapshot().values()) if core.rates
                        else 0,
@@ -159,20 +195,23 @@ def _declare(svc: transport.Service, core: RecorderCore, dim: int) -> list:
 def _undeclare(subs: list) -> None:
     for sub in subs:
         try:
-            sub.undeclare()
+            if isinstance(sub, Handoff):
+                sub.close()
+            else:
+                sub.undeclare()
         except Exception:
             pass
 
 
 def _run(svc: transport.Service, core: RecorderCore, subs: list, png: bool) -> int:
-    core.start(svc.run_epoch())  # started mid-run: from there
+    core.start(svc.run_epoch(timeout=1.0))  # started mid-run: from there
     malformed_seen: dict[str, int] = {}
     next_poll = time.time() + POLL_S
     reason = "error"
     fault: StorageError | None = None
     try:
         while svc.running():
-            core.drain(timeout=0.05)
+            core.drain(timeout=0.05, budget_s=DRAIN_S)
             core.loop_tick()
             if time.time() >= next_poll:
                 core.note_malformed(malformed_seen)
@@ -189,6 +228,8 @@ def _run(svc: transport.Service, core: RecorderCore, subs: list, png: bool) -> i
         fault = err
     finally:
         _undeclare(subs)
+        if fault is None:
+            core.drain()  # what the decode thread offered after the last round
         summary = core.finish(reason, png=png, fault=fault)
     if fault is not None:
         return _fail(svc, fault, core)
