@@ -17,6 +17,7 @@ from ..kalman import tdoa_fix
 from ..likelihood import likelihood_for
 from ..sdp import SdpTracker
 from .policies import (
+    ConsistencyScale,
     InnovationTest,
     LinkDetector,
     ManeuverAdaptation,
@@ -44,6 +45,7 @@ class RobustFit:
     z: np.ndarray  # every row's normal score at the posterior
     keys: tuple[Link, ...]  # the links of those rows
     used: int  # rows in the fit
+    nis: float | None  # the target's normalised innovation against the prediction
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,6 +83,14 @@ class MapTracker(Estimator):
         self.maneuver = ManeuverAdaptation(S.maneuver_quantile, self.innovation)
         self.restart = RestartPolicy(S.restart_margin)
         self.links = LinkDetector.from_settings(S, setup.min_anchors)
+        self.consistency = ConsistencyScale.from_settings(S)
+        self._bias_var = 0.0
+        if S.bias_floor and setup.noise is not None and setup.noise.model == "uwb":
+            from ...noise_models import UwbNoise
+
+            uwb = setup.noise.uwb if setup.noise.uwb is not None else UwbNoise()
+            self._bias_var = float(uwb.bias_std) ** 2
+        self._floor: np.ndarray | None = None
         self._sdp = SdpTracker(TrackerSetup(
             dimension=setup.dimension, signal_speed=setup.signal_speed,
             epoch_interval=setup.epoch_interval, mobile_ids=setup.mobile_ids,
@@ -104,6 +114,7 @@ class MapTracker(Estimator):
                                          self.settings.initial_mobile_std)
         self._pending = None
         self.links.reset()
+        self.consistency.reset()
         self._prep.reset()
         self._sdp.reset()
 
@@ -130,20 +141,22 @@ class MapTracker(Estimator):
 
     def export_state(self) -> TrackState:
         """The track after the last step; `extra` holds the whole state (so a resume is
-        exact): x, P, the link detector's averages and flags, the SDP anchor's track."""
-        s, L = self.state, self.layout
-        idx = L.target_block
+        exact): x, P, the link detector's averages and flags, the consistency scale, the
+        SDP anchor's track. `covariance` is the reported one (as position_cov: the
+        filter's times the consistency scale, plus the bias floor)."""
+        s = self.state
         last = self._prep.last_epoch
         on = s.has_target
         return TrackState(
             epoch=-1 if last is None else last, target=self.setup.target, estimator=self.name,
             position=vec(s.position) if on else None, velocity=vec(s.velocity) if on else None,
-            covariance=mat(s.P[np.ix_(idx, idx)]) if on else None,
+            covariance=mat(self._reported_cov()) if on else None,
             mobiles={mid: vec(s.mobile(k)) for k, mid in enumerate(self.mids)},
             mobiles_cov={mid: mat(s.mobile_cov(k)) for k, mid in enumerate(self.mids)},
             extra={"x": vec(s.x), "P": mat(s.P), "has_target": on,
                    "links": [[r, e, float(v)] for (r, e), v in self.links.average.items()],
                    "flagged": sorted([r, e] for r, e in self.links.flagged),
+                   "consistency": [self.consistency.value, self.consistency.samples],
                    "sdp": msgspec.structs.asdict(self._sdp.export_state())})
 
     def resume(self, state: TrackState) -> None:
@@ -158,6 +171,11 @@ class MapTracker(Estimator):
             self._sdp.resume(msgspec.convert(ex["sdp"], TrackState))
             s.x, s.P, s.has_target = x, P, bool(ex["has_target"])
             self.links.average, self.links.flagged = average, flagged
+            if "consistency" in ex:
+                k, n = ex["consistency"]
+                self.consistency.value, self.consistency.samples = float(k), int(n)
+            else:
+                self.consistency.restart()
         else:
             for k, mid in enumerate(self.mids):
                 sl = L.slot(k + 1)
@@ -173,6 +191,7 @@ class MapTracker(Estimator):
                     idx = L.target_block
                     s.P[np.ix_(idx, idx)] = array(state.covariance, (2 * m, 2 * m))
             self._sdp.resume(state)
+            self.consistency.restart()  # another estimator's covariance: start again
         self._prep.resume(state.epoch)
 
     def start_track(self, position: np.ndarray, position_std: float = 0.5,
@@ -208,11 +227,13 @@ class MapTracker(Estimator):
         notes = prep.notes(st.min_anchors)
         rejected = dict(prep.rejected)
         target_usable = prep.usable[st.target]
+        started = False
         if not self.state.has_target and target_usable:
             init = sdp_target if sdp_target is not None else self._tdoa_init(prep)
             if init is not None:
                 self.state.start_target(init, S.initial_position_std, None,
                                         S.initial_velocity_std)
+                started = True
         rows_all = self.rows.build(prep, self.state.has_target and target_usable)
         restarted = False
         fit = self._robust_fit(rows_all, self.state) if len(rows_all) else None
@@ -230,9 +251,14 @@ class MapTracker(Estimator):
             for why, n in fit.rejected.items():
                 count(rejected, why, n)
             self.links.update(fit.keys, fit.z)
+            if restarted or started:
+                self.consistency.restart()
+            elif not fit.suspect:
+                self.consistency.update(fit.nis, self.m)
         clock.stop()
         if self.state.has_target:  # the SDP's own track follows the filter
             self._sdp.set_track(self.state.position, self.state.velocity, self.state.mobiles())
+        self._update_floor(rows_all)
         return self._estimate(data, prep, fit, rejected, notes, restarted, t0, solver_s,
                               sdp_target, sdp_mobiles)
 
@@ -260,7 +286,7 @@ class MapTracker(Estimator):
             iterations=1 + int(restarted), n_toa=0 if fit is None else fit.used,
             missing=list(prep.missing), solve_s=time.perf_counter() - t0,
             solver_s=solver_s, target=st.target, detail="; ".join(notes),
-            position_cov=s.P[:m, :m].copy() if s.has_target else None,
+            position_cov=self._reported_cov()[:m, :m] if s.has_target else None,
             mobiles_cov=mobiles_cov,
             sdp_position=None if sdp_target is None else np.asarray(sdp_target, float).copy(),
             sdp_mobiles={k: np.asarray(v, float).copy() for k, v in sdp_mobiles.items()},
@@ -302,22 +328,29 @@ class MapTracker(Estimator):
         `state`."""
         mu, P = state.x.copy(), state.P.copy()
         keep, rejected = self.links.leave_out(rows_all)
-        g = self.gate.apply(self.solver, rows_all, mu, P, keep)
+        prior = self._prior(mu, P)
+        g = self.gate.apply(self.solver, rows_all, prior, keep)
         for why, n in g.rejected.items():
             count(rejected, why, n)
         failed = dict(g.failed)
-        prior = Prior.of(mu, P, self._bprec)
         rows = rows_all.take(g.keep)
         fit = self.solver.fit(rows, prior, mu.copy(), g.offsets)
         suspect = False
+        nis0: float | None = None
+        k = self.consistency.value
         if state.has_target and not g.jumped:
-            adapt = self.maneuver.adapt(self.innovation.nis(fit.H, prior.Lam, fit.x, mu, P,
-                                                            rows), P)
+            nis = self.innovation.nis(fit.H, prior.Lam, fit.x, mu, P, rows)
+            nis0 = nis.get(0)
+            adapt = self.maneuver.adapt(nis, P, k)
             suspect |= adapt.lost
             if adapt.P is not None:  # the prior was too sharp: refit from the prediction
                 P = adapt.P
-                prior = Prior.of(mu, P, self._bprec)
+                prior = self._prior(mu, P)
                 fit = self.solver.fit(rows, prior, mu.copy(), g.offsets)
+        if prior.phi.slots:  # the phi rows re-linearised once under the posterior
+            Cp = inverse(fit.H)[:self.layout.ns, :self.layout.ns]
+            prior = prior.relinearised(self.layout, fit.x, Cp, self.settings.phi_linearise_ratio)
+            fit = self.solver.fit(rows, prior, fit.x, fit.b)
         fit, rows, C, z_fit = self._posterior_gate(fit, rows, prior, rejected, failed)
         suspect |= any(self.gate.lost(nf, g.kept.get(e_i, 0)) for e_i, nf in failed.items())
         ns = self.layout.ns
@@ -325,17 +358,46 @@ class MapTracker(Estimator):
         if len(rows) == len(rows_all):
             z_raw = z_fit
         else:  # every row's score at the posterior (the link detector, the inlier count)
-            e_all, d_all, u_all = self.solver.residuals(rows_all, fit.x, fit.b)
-            z_raw = self.solver.lik.score(e_all, d_all,
-                                          self.solver.row_variance(rows_all, u_all, C))
+            z_raw = self.solver.scores(rows_all, fit.x, fit.b, C, prior)
         gate = self.settings.outlier_gate
         if not suspect and len(rows):
             suspect = self.innovation.lost(self.innovation.nis(fit.H, prior.Lam, fit.x, mu,
-                                                               P, rows))
+                                                               P, rows), k)
         return RobustFit(fit.x, 0.5 * (Pn + Pn.T), rejected, suspect,
                          int((np.abs(z_raw) <= gate).sum()),
                          float(np.minimum(z_raw * z_raw, gate ** 2).sum()),
-                         z_raw, rows_all.key, len(rows))
+                         z_raw, rows_all.key, len(rows), nis0)
+
+    def _reported_cov(self) -> np.ndarray:
+        """The target's [y, v] covariance as reported: the filter's times the consistency
+        scale, plus the bias floor on the position (_update_floor)."""
+        idx = self.layout.target_block
+        C = self.consistency.value * self.state.P[np.ix_(idx, idx)]
+        if self._floor is not None:
+            m = self.m
+            C[:m, :m] += self._floor
+        return C
+
+    def _update_floor(self, rows: Rows) -> None:
+        """The position error the links' fixed biases leave: the likelihood takes a UWB
+        link's per-run bias as white noise, so the filter averages it down with time; it
+        does not average out. bias_std^2 (U^T U)^-1 over the unit vectors U from the
+        anchors heard to the track (None: no UWB bias, or too few anchors)."""
+        self._floor = None
+        s, m = self.state, self.m
+        if self._bias_var <= 0 or not s.has_target or not len(rows):
+            return
+        sel = (rows.emitter == 0) & ~rows.phi
+        if int(sel.sum()) < m:
+            return
+        U = s.position[None, :] - rows.X[sel]
+        U = U / np.maximum(np.linalg.norm(U, axis=1), 1e-9)[:, None]
+        G = U.T @ U
+        if np.linalg.cond(G) < 1e8:
+            self._floor = self._bias_var * np.linalg.inv(G)
+
+    def _prior(self, mu: np.ndarray, P: np.ndarray) -> Prior:
+        return Prior.of(self.layout, mu, P, self._bprec, self.settings.phi_linearise_ratio)
 
     def _posterior_gate(self, fit: Fit, rows: Rows, prior: Prior, rejected: dict[str, int],
                         failed: dict[int, int]) -> tuple[Fit, Rows, np.ndarray, np.ndarray]:
@@ -343,8 +405,7 @@ class MapTracker(Estimator):
         dropped = 0
         while True:
             C = inverse(fit.H)
-            z = self.solver.lik.score(fit.e, fit.d,
-                                      self.solver.row_variance(rows, fit.u, C, fit.Je))
+            z = self.solver.fit_scores(rows, fit, C)
             worst = self.posterior_gate.worst(z, rows, dropped)
             if worst is None:
                 return fit, rows, C, z
