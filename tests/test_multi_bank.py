@@ -100,10 +100,16 @@ def test_association_without_ids_finds_each_emitter_and_its_toas(associator):
     once, birth_scans = 1, as the association is what is judged here; the two-scan birth
     is test_two_scan_birth_needs_a_candidate_where_it_recurs)"""
     sc = _multi()
-    share, confirmed = _origins_right(sc, 11, bank_settings(sc, associator=associator,
-                                                            birth_scans=1))
-    assert share >= 0.85  # measured ~0.9 (wrong ones: TOAs within the noise of the true one)
-    assert confirmed[2:] == [4] * (sc.epochs - 2)
+    shares = []
+    for seed in (11, 12, 13, 14):  # four paired seeds: one alone sits on the margin
+        share, confirmed = _origins_right(sc, seed, bank_settings(sc, associator=associator,
+                                                                  birth_scans=1))
+        shares.append(share)
+        assert confirmed[2:] == [4] * (sc.epochs - 2), seed
+    # measured: mean 0.89 (gnn) / 0.89 (jpda), worst seed 0.85 (seed 11, where a track
+    # drifts off its target for a few epochs); the wrong ones are TOAs within the noise of
+    # the true one
+    assert sum(shares) / len(shares) >= 0.85 and min(shares) >= 0.8, shares
 
 
 def test_clean_scene_is_tracked_exactly():

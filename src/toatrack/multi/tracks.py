@@ -104,7 +104,16 @@ def target_prior(flt: Estimator, last: Estimate | None, dt: float) -> Prior | No
             return None
         y = np.asarray(st.position, float)
         v = np.asarray(st.velocity, float)
-        return _cv(y, v, np.asarray(st.covariance, float), dt, q)
+        C = np.asarray(st.covariance, float)
+        # map exports its covariance times its consistency scale (issue 14: calibrated
+        # for the user); association's gates and inflation were tuned on the filter's
+        # own, and a fresh track's scale (3) widens its gates enough to take a newborn
+        # target's TOAs (tests/test_multi_bank.py: births starved), so gate on the
+        # filter's own until the association is re-tuned on calibrated covariances
+        k = (st.extra or {}).get("consistency") if st.estimator == "map" else None
+        if isinstance(k, list | tuple) and k and isinstance(k[0], int | float) and k[0] > 0:
+            C = C / float(k[0])
+        return _cv(y, v, C, dt, q)
     x, P, vc = getattr(flt, "x", None), getattr(flt, "P", None), getattr(flt, "vc", None)
     if x is not None and P is not None and vc is not None:
         if not getattr(flt, "has_target", True):
