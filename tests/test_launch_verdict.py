@@ -142,3 +142,16 @@ def test_the_catalogue_and_the_summary_name_a_disruption(tmp_path, finished, cap
     assert "completed: estimates disrupted: fusion counts 4 epochs disrupted" in line
     text = plain_summary(summary(predicted=2), rec)
     assert "status            completed: estimates disrupted: " in text
+
+
+def test_late_samples_alone_disrupt_nothing():
+    """A few samples after their deadline (a loaded host) degrade their epochs, counted by
+    reason, but do not make a normal run exit 4; held, empty or predicted epochs do."""
+    from types import SimpleNamespace
+
+    from toatrack.services.fusion.core import FusionCore
+
+    core = SimpleNamespace(disrupted={"late": 3}, NOT_DISRUPTING=FusionCore.NOT_DISRUPTING)
+    assert FusionCore.disrupted_epochs(core) == 0  # type: ignore[arg-type]
+    core.disrupted = {"late": 3, "gated": 2, "predicted": 1}
+    assert FusionCore.disrupted_epochs(core) == 3  # type: ignore[arg-type]

@@ -194,6 +194,17 @@ class FusionCore:
         self._count(est, closed, held)
         return est
 
+    # reasons counted in `disrupted` (health, and so the runner's verdict): an epoch
+    # degraded by samples that came after its deadline is counted by reason ("late") but
+    # disrupts nothing by itself: on a loaded 2-core host a few samples of a normal run
+    # miss the deadline (3 late, 3 degraded epochs of 30 at load 3), which is the
+    # degraded mode working, and the run's late count already says so
+    NOT_DISRUPTING = frozenset({"late"})
+
+    def disrupted_epochs(self) -> int:
+        """Epochs not "ok" for fusion's own reasons (NOT_DISRUPTING left out)."""
+        return sum(n for why, n in self.disrupted.items() if why not in self.NOT_DISRUPTING)
+
     def _count(self, est: Estimate, closed: ClosedEpoch, held: bool) -> None:
         """What disrupted this epoch, if fusion's own doing (not a missing receiver): an
         epoch nobody's samples reached ("empty"), held by the restart gate ("gated"),

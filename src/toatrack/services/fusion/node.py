@@ -279,7 +279,7 @@ class FusionNode:
                    estimator=getattr(core.estimator, "name", "?"),
                    deadline_ms=self.deadline_s * 1e3, inherited=core.inherited,
                    reacquired=core.reacquired[-10:],
-                   disrupted=sum(core.disrupted.values()),
+                   disrupted=core.disrupted_epochs(),
                    disrupted_reasons=dict(core.disrupted), recovered=core.recovered,
                    resumed_from=core.resumed_from, link_drops=self.link_drops,
                    stalls=[round(s, 3) for _, s in self.watch.stalls],
