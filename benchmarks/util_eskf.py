@@ -2,7 +2,7 @@
 
     python benchmarks/util_eskf.py DATA_DIR --eskf ESKF_DIR [--json out.json]
                                    [--split held-out|tune|all] [--flights a,b]
-                                   [--tdoa3 published|all-pairs]
+                                   [--tdoa2-flag per-mode|true]
 
 The peer column of issue 16. ESKF_DIR is the dataset's `scripts/estimation/` (its `main.py`,
 `eskf_class.py`, `plot_util.py`, with `../utility/praser.py` beside it), exported by the
@@ -31,11 +31,15 @@ pose_x..z), then exactly what main.py does with that CSV:
   (`interp_meas`); min_t = min(first TDOA, first IMU, first pose time); every time base
   reset to min_t;
 * lines 103-104: IMU downsampled by 8 (`downsamp`: three halvings);
-* lines 106-118: TDOA: `TDOA2 = True` is hard-coded at line 72, so for EVERY flight the
-  eight consecutive pairs (7,0), (0,1), ... (6,7) are kept (`extract_tdoa_meas`) and each
-  downsampled by 8; the other pairs (most of a TDOA3 flight's) are dropped. `--tdoa3
-  all-pairs` instead takes the `else` branch (line 118: all pairs, downsampled by 8) for
-  the TDOA3 flights; the default `published` is the code as published;
+* lines 106-118: TDOA: main.py's switch `TDOA2` (line 72, published as `True`), which its
+  user sets for the data at hand, is set per flight from the flight's mode (default
+  `--tdoa2-flag per-mode`): a TDOA2 flight keeps the eight consecutive pairs (7,0), (0,1),
+  ... (6,7) (`extract_tdoa_meas`), each downsampled by 8; a TDOA3 flight takes the `else`
+  branch (line 118: all pairs, downsampled by 8). `--tdoa2-flag true` keeps the published
+  `True` for every flight: a TDOA3 flight then keeps only its consecutive pairs (about a
+  sixth of them) and the filter starves (measured: 14 of the 19 TDOA3 flights diverge
+  against 9 of 19 per mode). Per mode reproduces issue 16's quoted figures (30 of 40
+  converged, 10 diverged);
 * lines 120-122: pairs sorted by time;
 * lines 126-142: the merged time base t = unique(IMU and UWB times), X0 = (1.25, 0, 0.07)
   position and zero velocity, q0 = identity, P0 = diag(0.1^2) for position, velocity and
@@ -54,7 +58,9 @@ block Ppo[:, :3, :3] (of the body position; the lever arm's attitude term, ~1 cm
 left out), so NEES is its own. Window: takeoff + 3 s to landing; divergence: RMSE > 1 m,
 also when the estimate turns non-finite. "used"/"rejected": pairs that passed / failed
 their 5-sigma gate (seen as Ppo[k] == Ppr[k] after UWB_correct). CPU time per flight is
-the loop's process time (their code is pure-Python numpy; about 0.2 ms per step).
+the loop's process time (their code is pure-Python numpy and pyquaternion: about 2 ms
+per step on a shared 2-core machine, 2-3x faster than real time; not a fair cost
+comparison with our trackers, only a note).
 
 Deviations from main.py: the input comes from our reader instead of pandas reading the
 CSV (same numbers: the CSV holds the same float64 values as text); main.py's error
@@ -204,7 +210,7 @@ def tag_position(Xpo: np.ndarray, q_wxyz: np.ndarray, t_uv: np.ndarray) -> np.nd
 
 
 def run_flight(m: ModuleType, data_dir: Path, entry: dict, survey: str,
-               tdoa3: str = "published") -> dict:
+               tdoa2_flag: str = "per-mode") -> dict:
     from toatrack.estimators.tdoa_pairs import Output
     from toatrack.eventlog import read_eventlog
     from toatrack.flight_score import score
@@ -213,7 +219,7 @@ def run_flight(m: ModuleType, data_dir: Path, entry: dict, survey: str,
     path = data_dir / entry["path"]
     flight = load_flight(path, data_dir / survey, name=entry["name"], mode=entry["mode"])
     cols, offset = csv_columns(read_eventlog(path))
-    branch = not (tdoa3 == "all-pairs" and entry["mode"] == "TDOA3")
+    branch = tdoa2_flag == "true" or entry["mode"] == "TDOA2"
     w0 = time.perf_counter()
     r = run_their_eskf(m, cols, flight.anchors, tdoa2_branch=branch)
     wall = time.perf_counter() - w0
@@ -247,9 +253,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="the dataset's scripts/estimation directory (their code, unchanged)")
     ap.add_argument("--split", choices=("all", "tune", "held-out"), default="all")
     ap.add_argument("--flights", default=None, help="comma-separated flight names")
-    ap.add_argument("--tdoa3", choices=("published", "all-pairs"), default="published",
-                    help="TDOA3 flights: main.py as published (TDOA2 = True: consecutive "
-                         "pairs only) or its else branch (all pairs)")
+    ap.add_argument("--tdoa2-flag", choices=("per-mode", "true"), default="per-mode",
+                    help="main.py's TDOA2 switch: set from each flight's mode (default) or "
+                         "True for every flight as published (TDOA3 flights: consecutive "
+                         "pairs only)")
     ap.add_argument("--json", type=Path, default=None, help="write every figure here")
     args = ap.parse_args(argv)
     manifest = json.loads(MANIFEST.read_text())
@@ -272,9 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     flights.sort(key=lambda e: e["split"] != "held-out")
     t0 = time.perf_counter()
     rows = []
-    print("flight  split  mode  obstacle  RMSE  p95  z  NEES  used/offered  cpu_s  note")
+    print("flight  split  mode  obstacle  RMSE  p95  z  NEES  used/offered  wall_s  note")
     for e in flights:
-        s = run_flight(m, args.data_dir, e, manifest["surveys"][e["date"]]["path"], args.tdoa3)
+        s = run_flight(m, args.data_dir, e, manifest["surveys"][e["date"]]["path"], args.tdoa2_flag)
         rows.append(s)
         note = "DIVERGED" if s["diverged"] else ""
         if s["eskf_error"]:
@@ -299,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(_json_safe(
             {"protocol": "issue 16", "peer": "UTIL dataset ESKF (scripts/estimation, "
-             "unchanged)", "tdoa3": args.tdoa3, "wall_s": wall,
+             "unchanged)", "tdoa2_flag": args.tdoa2_flag, "wall_s": wall,
              "all": aggregate(rows), "groups": groups(rows), "flights": rows}), indent=1))
     for split in ("held-out", "tune"):
         sel = [r for r in rows if r["split"] == split]
