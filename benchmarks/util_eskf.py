@@ -66,6 +66,11 @@ Deviations from main.py: the input comes from our reader instead of pandas readi
 CSV (same numbers: the CSV holds the same float64 values as text); main.py's error
 computation (a smoothing spline of the Vicon position over the whole log, lines 163-184)
 and plots are replaced by our protocol; nothing else.
+
+Measured (2026-12-22, per mode, 40 flights, 630 s on a loaded 2-core machine): 30 of 40
+converged, median 0.316 m over those (0.26-0.50), 10 diverged (1.9-510 m), as issue 16
+quotes; held-out flights 17: median 0.29 m, p95 0.59 m, z 0.24 m, divergences 3; NEES in
+its band on none (the filter is over-confident: NEES 6-35 where the band is about 2.4-3.7).
 """
 
 from __future__ import annotations
