@@ -106,10 +106,12 @@ def test_a_frozen_fusion_catches_up_and_stops_on_sigterm(make_runner):
     after = [j for j in range(box["cont"] + 1, r.epochs) if st[j] != "ok"]
     assert len(after) <= 3, ({j: r.estimates[j].detail for j in after if j in r.estimates},
                              log)
-    # the epochs of the freeze came from the run's store, none closed empty
+    # the epochs of the freeze were estimated, none closed empty or only predicted: their
+    # samples were queued by Zenoh or come from the publishers' caches (zenoh.ext), so a
+    # 3 s freeze may need nothing from the run's store (`recovered` counts what did)
     odd = {j: s for j, s in enumerate(st) if s in ("missing", "predicted")}
     assert not odd, (odd, box, status, log)
-    assert status["stalls"] and status["recovered"] >= 1, status
+    assert status["stalls"], status  # fusion noticed its own stall
     assert log.count("lost (liveliness token gone)") < len(r.sc.anchors) // 2, log
     # it honoured SIGTERM: exited by itself (status 0) within the runner's grace
     assert "fusion ignored SIGTERM" not in log

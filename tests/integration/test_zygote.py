@@ -29,7 +29,7 @@ def parent_of(pid: int) -> int:
 
 
 def test_forked_services_are_the_runners_children_and_start_within_budget(make_runner):
-    r = make_runner(scenario="example1", run_id="zygote", speed=5.0, epochs=50, secure=True,
+    r = make_runner(scenario="example1", run_id="forked", speed=5.0, epochs=50, secure=True,
                     start_mode="zygote")
     assert r.start(), log_of(r)
     assert r.zygote is not None and r.zygote.alive(), log_of(r)
@@ -51,7 +51,7 @@ def test_forked_services_are_the_runners_children_and_start_within_budget(make_r
     r.shutdown()
     c = r.children["anchor-3"]
     assert c.restarts == 1 and c.history[0] == old and len(c.history) == 2
-    assert "zygote:" not in log_of(r)  # nothing fell back to a new interpreter
+    assert "[launch] zygote:" not in log_of(r)  # nothing fell back to a new interpreter
     assert not pid_alive(r.zygote.proc.pid)
 
 
