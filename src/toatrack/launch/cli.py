@@ -55,6 +55,13 @@ from .runner import Runner
 if TYPE_CHECKING:
     from ..console import Console
 
+# "parallel" stays the default although the pre-forked start is faster (issue 17.3,
+# `python benchmarks/reliability.py startup --repeats 2`, Example 1, 21 processes, load 5-8
+# on 2 cores: first estimate 4.1 s against 9.5 s, 4.2 against 17.5 CPU s, PSS 394 against
+# 734 MB): with the zygote, a SIGKILLed runner leaves a recording without its footer
+# (tests/integration/test_runner.py::test_sigkill_to_the_runner_leaves_no_orphan fails:
+# the forked recorder does not get its parent-death SIGTERM), which the parallel start
+# does not; `toatrack summarize` repairs it, but that is a regression to fix first
 DEFAULT_START_MODE = "parallel"
 
 
