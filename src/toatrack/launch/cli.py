@@ -6,13 +6,12 @@ fixed stage or a fixed time. It then watches the run: a live display (progress, 
 late samples, the current position error and range, fusion latency), every child's exit
 (a child that dies mid-run is restarted per its node-table restart policy and reported),
 liveliness tokens (a service lost mid-run), health replies (a frozen service) and the
-recorder (a stalled recorder). When the
-target has emitted every epoch and the last estimate is in (cross-checked against fusion's
-own counters: a forged Estimate proves nothing), it stops everything: SIGTERM, SIGKILL
-after a grace period, the recorder last so its summary and .rrd are complete. Children run
-in their own process group; each sets PR_SET_PDEATHSIG itself, exits at once if its parent
-is not the pid the runner passed in TOATRACK_PARENT_PID, and watches its parent pid, so a
-killed runner leaves no orphan and no bound port.
+recorder (a stalled recorder). When the target has emitted every epoch and the last
+estimate is in (cross-checked against fusion's own counters: a forged Estimate proves
+nothing), it stops everything: SIGTERM, SIGKILL after a grace period, the recorder last
+so its summary and .rrd are complete. Children run in their own process group; each sets
+PR_SET_PDEATHSIG itself, exits at once if its parent is not the pid the runner passed in
+TOATRACK_PARENT_PID, and watches its parent pid: a killed runner leaves no orphan.
 
 Exit status 0 when the run completed: the target emitted every epoch, fusion estimated the
 last epoch, at least 95 % of the epochs were estimated and the recording holds them; 4 when
@@ -55,13 +54,8 @@ from .runner import Runner
 if TYPE_CHECKING:
     from ..console import Console
 
-# "parallel" stays the default although the pre-forked start is faster (issue 17.3,
-# `python benchmarks/reliability.py startup --repeats 2`, Example 1, 21 processes, load 5-8
-# on 2 cores: first estimate 4.1 s against 9.5 s, 4.2 against 17.5 CPU s, PSS 394 against
-# 734 MB): with the zygote, a SIGKILLed runner leaves a recording without its footer
-# (tests/integration/test_runner.py::test_sigkill_to_the_runner_leaves_no_orphan fails:
-# the forked recorder does not get its parent-death SIGTERM), which the parallel start
-# does not; `toatrack summarize` repairs it, but that is a regression to fix first
+# not "zygote" (2.3x faster to the first estimate): a SIGKILLed runner's forked recorder
+# leaves its recording without a footer (README, start-up)
 DEFAULT_START_MODE = "parallel"
 
 
