@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import socket
 import sys
 import tempfile
 import threading
@@ -26,30 +25,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from util_reliability import free_port, pss_mb
 
 from toatrack.launch import Runner
 from toatrack.scenario import resolve_scenario_path
 
 TICK = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def pss_mb(pids: list[int]) -> float:
-    """Summed PSS (shared pages split between the processes that map them)."""
-    total = 0
-    for pid in pids:
-        try:
-            for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-                if line.startswith("Pss:"):
-                    total += int(line.split()[1])
-        except (FileNotFoundError, ProcessLookupError, PermissionError):
-            pass
-    return total / 1024.0
 
 
 def cpu_s(pids: list[int]) -> float:

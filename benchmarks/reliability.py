@@ -62,6 +62,7 @@ from util_reliability import (
     back_after,
     back_epoch,
     burners,
+    epochs_on_disk,
     errors,
     finish,
     kill_at,
@@ -76,7 +77,6 @@ from util_reliability import (
 from toatrack import messages, transport
 from toatrack.launch import Runner
 from toatrack.model import TARGET_ID
-from toatrack.recording import read_entities
 
 CASES = ("anchor", "fusion", "mobile", "recorder", "router", "flood", "anchor-freeze",
          "fusion-freeze", "future", "resume", "startup", "startup-load", *ops.CASES)
@@ -155,14 +155,7 @@ def case_recorder(out: Path) -> dict:
     box: dict = {}
     kill_at(r, "recorder", 15, box)
     res = finish(r)
-    if r.summary() is None:
-        r.recover_recording()
-    on_disk: set[int] = set()
-    for rrd in r.run_dir.glob("*.rrd"):
-        try:
-            on_disk |= read_entities(rrd).get("world/target/estimate", set())
-        except Exception:
-            pass
+    on_disk = epochs_on_disk(r)
     missing = len(set(r.estimates) - on_disk)
     summary = r.summary()
     return {"epochs missing from disk": missing, "summary present": int(summary is not None),

@@ -24,7 +24,15 @@ from pathlib import Path
 
 import msgpack
 import zenoh
-from util_reliability import back_after, finish, free_port, kill_at, make, statuses
+from util_reliability import (
+    back_after,
+    epochs_on_disk,
+    finish,
+    free_port,
+    kill_at,
+    make,
+    statuses,
+)
 
 from toatrack import messages, transport
 from toatrack.recording import read_entities
@@ -45,14 +53,7 @@ def case_recorder_caches(out: Path, advanced: bool = True) -> dict:
         res = finish(r)
     finally:
         os.environ.pop("TOATRACK_ADVANCED", None)
-    if r.summary() is None:
-        r.recover_recording()
-    on_disk: set[int] = set()
-    for rrd in r.run_dir.glob("*.rrd"):
-        try:
-            on_disk |= read_entities(rrd).get("world/target/estimate", set())
-        except Exception:
-            pass
+    on_disk = epochs_on_disk(r)
     missing = len(set(r.estimates) - on_disk)
     summary = r.summary()
     rec = (summary or {}).get("recording", {})

@@ -98,6 +98,22 @@ def errors(r: Runner, emitter: str) -> dict[int, float]:
     return out
 
 
+def epochs_on_disk(r: Runner) -> set[int]:
+    """The epochs whose estimate the run's recording holds (every segment; the recording
+    repaired first if the recorder left no summary)."""
+    from toatrack.recording import read_entities
+
+    if r.summary() is None:
+        r.recover_recording()
+    on_disk: set[int] = set()
+    for rrd in r.run_dir.glob("*.rrd"):
+        try:
+            on_disk |= read_entities(rrd).get("world/target/estimate", set())
+        except Exception:
+            pass
+    return on_disk
+
+
 def pss_mb(pids: list[int]) -> float:
     """Summed PSS (shared pages split between the processes that map them)."""
     total = 0
