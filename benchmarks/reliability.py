@@ -274,8 +274,9 @@ def case_freeze(out: Path, victim: str, seconds: float = 3.0, at: int = 15) -> d
         os.killpg(pid, signal.SIGCONT)
         box["cont_epoch"] = r.current_epoch()
 
-    at_epoch(r, at, freeze, box).join(timeout=300)
+    t = at_epoch(r, at, freeze, box)  # not joined first: the runner supervises meanwhile
     res = finish(r)
+    t.join(timeout=60)
     v = r.verdict(r.summary())
     st = statuses(r)
     cont = box.get("cont_epoch", r.epochs)
@@ -483,10 +484,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--burners", type=int, default=12, help="startup-load: CPU burners")
     p.add_argument("--estimator", default=None, help="startup: fusion's (default map)")
     p.add_argument("--staged", action="store_true", help="startup: also the staged start")
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                   help="keep every run's directory (launch.log, recording) under DIR")
     args = p.parse_args(argv)
     cases = CASES if args.case == "all" else (args.case,)
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp)
+        out = Path(tmp) if args.keep is None else args.keep
+        out.mkdir(parents=True, exist_ok=True)
         for case in cases:
             vs = variants(case, out, args)
             rows: dict[str, list[dict]] = {name: [] for name, _ in vs}
