@@ -214,6 +214,12 @@ class NavigationSpec(_Section, frozen=True, kw_only=True):
         "intercept: the longest prediction of the target trusted (s); a target not "
         "catchable under the prediction is chased towards its position this far ahead",
         gt=0)] = 60.0
+    coast_s: Annotated[float, _doc(
+        "the navigator service's dead reckoning while no estimate comes (fusion down, "
+        "frozen or restarting): it keeps commanding on the last estimate's constant-velocity "
+        "prediction and its own commands for at most this long (s of scenario time), then "
+        "the mobiles hold their last velocity; 0 turns it off. The offline simulator never "
+        "lacks an estimate", ge=0)] = 20.0
 
 
 class RegionSpec(_Section, frozen=True, kw_only=True):

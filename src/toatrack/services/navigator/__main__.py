@@ -26,13 +26,13 @@ def main(argv: list[str] | None = None) -> int:
         args.overrides = [*args.overrides, f"navigation.law={args.law}"]
     sc = load(args)
     with transport.Service("navigator", args.id, args) as svc:
-        core = NavigatorCore(sc, svc.run)
+        core = NavigatorCore(sc, svc.run, sc.epoch_interval / args.speed)
         inbox: queue.Queue = queue.Queue()
         # data publishers with a cache (services/state.py: zenoh.ext)
         pubs = {k: data_publisher(svc.session, svc.keys.cmd(k),
                                   messages.ENCODINGS[messages.COMMAND], transport.RELIABLE_CC)
                 for k in sc.mobile_ids}
-        state = {"last_epoch": -1, "commands": 0}
+        state = {"last_epoch": -1, "commands": 0, "coasted": 0}
         def on_estimate(m: messages.EstimateMsg, _s) -> None:
             core.check_epoch(m.epoch)  # raises: counted by transport.receive
             inbox.put(m)
@@ -44,20 +44,26 @@ def main(argv: list[str] | None = None) -> int:
                      args.wait_timeout)
         svc.ready(lambda: dict(state))
         core.start_epoch = max(0, svc.run_epoch())  # > 0 only when restarted mid-run
+        coasting = False
         while svc.running():
             try:
-                est = inbox.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            try:
-                cmds = core.commands(est)
+                cmds = core.commands(inbox.get(timeout=0.05))
+            except queue.Empty:  # no estimate: is the next one overdue?
+                cmds = core.coast()
+                if cmds and not coasting:
+                    svc.log.warning("no estimate for epoch %d: coasting on epoch %d's",
+                                    core.last_epoch, core.last_real_epoch)
             except messages.InvalidMessage as err:  # far ahead (raced check_epoch)
                 svc.counters.drop(messages.ESTIMATE, err, svc.keys.estimate())
                 continue
+            if coasting and core.last_real_epoch == core.last_epoch:
+                svc.log.info("estimates again from epoch %d (%d epochs coasted so far)",
+                             core.last_epoch, core.coasted)
+            coasting = core.last_real_epoch < core.last_epoch
             for cmd in cmds:
                 pubs[cmd.mobile].put(messages.encode(cmd))
                 state["commands"] += 1
-            state["last_epoch"] = core.last_epoch
+            state.update(last_epoch=core.last_epoch, coasted=core.coasted)
         sub.undeclare()
         for p in pubs.values():
             p.undeclare()
