@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import stats
+from scipy.special import chdtri  # chi2.ppf(q, m) = chdtri(m, 1 - q), without scipy.stats
 from scipy.optimize import linear_sum_assignment
 
 from ..estimators.kalman import ConstantVelocityKF
@@ -118,7 +118,7 @@ class StaticFusionTracker:
                 out[sel] = np.abs(rho[:, -1] - rho[:, -2]) <= base + slack
                 continue
             c2, _, _, _ = self._fit(P, rho)
-            out[sel] = c2 <= stats.chi2.ppf(_CHI2_Q, k - m - 1)
+            out[sel] = c2 <= chdtri(k - m - 1, 1.0 - _CHI2_Q)
         return out
 
     def _fit(self, P: np.ndarray, rho: np.ndarray
@@ -204,7 +204,7 @@ class StaticFusionTracker:
         if not self.tracks or not fixes:
             return {}
         m = self.m
-        gate = stats.chi2.ppf(_CHI2_Q, m)
+        gate = chdtri(m, 1.0 - _CHI2_Q)
         C = np.full((len(self.tracks), len(fixes)), 1e9)
         for i, tr in enumerate(self.tracks):
             for j, (y, cov, _) in enumerate(fixes):

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
+from scipy.special import chdtri  # chi2.ppf(q, m) = chdtri(m, 1 - q); scipy.stats costs 0.7 s
 
 from .rows import Link, Rows
 from .settings import MapSettings
@@ -217,7 +217,7 @@ class ManeuverAdaptation:
         q /= consistency
         if q > self.test.innovation_gate ** 2 * L.m:
             return ManeuverOutcome(None, True)
-        if self.quantile >= 1.0 or q <= stats.chi2.ppf(self.quantile, L.m):
+        if self.quantile >= 1.0 or q <= chdtri(L.m, 1.0 - self.quantile):
             return ManeuverOutcome(None, False)
         scale = np.ones(L.ns)
         scale[L.target_block] = np.sqrt(q / L.m)
