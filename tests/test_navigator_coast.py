@@ -33,10 +33,10 @@ def chase(sc, outage: range, epochs: int = 60) -> tuple[int | None, int]:
         if any(np.linalg.norm(v.position - y) <= sc.navigation.capture_radius
                for v in world.vehicles.values()):
             return j, core.coasted
-        for tick in np.arange(0.0, WALL, 0.05):  # the service's loop, 50 ms apart
-            now = j * WALL + tick
+        for tick in range(20):  # the service's loop, 10 ms apart (it waits 50 ms at most)
+            now = j * WALL + tick * 0.01
             cmds = (core.commands(truth_estimate(world, j), now=now)
-                    if j not in outage and abs(tick - 0.05) < 1e-9 else core.coast(now))
+                    if j not in outage and tick == 3 else core.coast(now))
             for c in cmds:
                 pending.setdefault(c.epoch, {})[c.mobile] = np.asarray(c.velocity)
         world.advance_mobiles(pending.pop(j, {}))  # a command for epoch j moves j -> j+1

@@ -27,7 +27,8 @@ from ... import messages, model
 from ...navigation import navigator_for_scenario
 from ...scenario import Scenario
 
-GRACE = 0.5  # wall intervals after its usual arrival time that an estimate is overdue
+GRACE = 0.7  # wall intervals after its usual arrival that an estimate is overdue (the
+# mobile moves on at 1.0, so a coasted command still lands in time)
 OFFSETS = 32  # arrival offsets the clock keeps
 MIN_OFFSETS = 3  # arrivals seen before the clock is trusted (coasting starts)
 

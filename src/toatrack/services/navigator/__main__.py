@@ -11,6 +11,8 @@ from .. import base_parser, default_wait, load
 from ..state import data_publisher
 from . import NavigatorCore
 
+LOG_AFTER = 3  # epochs coasted in a row before the log says so
+
 
 def build_parser():
     p = base_parser("navigator", __doc__)
@@ -44,22 +46,23 @@ def main(argv: list[str] | None = None) -> int:
                      args.wait_timeout)
         svc.ready(lambda: dict(state))
         core.start_epoch = max(0, svc.run_epoch())  # > 0 only when restarted mid-run
-        coasting = False
+        coasting = False  # said so: LOG_AFTER epochs coasted in a row (one late is not)
         while svc.running():
             try:
-                cmds = core.commands(inbox.get(timeout=0.05))
+                cmds = core.commands(inbox.get(timeout=0.02))  # coast on time
             except queue.Empty:  # no estimate: is the next one overdue?
                 cmds = core.coast()
-                if cmds and not coasting:
-                    svc.log.warning("no estimate for epoch %d: coasting on epoch %d's",
-                                    core.last_epoch, core.last_real_epoch)
             except messages.InvalidMessage as err:  # far ahead (raced check_epoch)
                 svc.counters.drop(messages.ESTIMATE, err, svc.keys.estimate())
                 continue
-            if coasting and core.last_real_epoch == core.last_epoch:
-                svc.log.info("estimates again from epoch %d (%d epochs coasted so far)",
+            lag = core.last_epoch - core.last_real_epoch
+            if lag >= LOG_AFTER and not coasting:
+                svc.log.warning("no estimate since epoch %d: coasting on its prediction",
+                                core.last_real_epoch)
+            elif lag == 0 and coasting:
+                svc.log.info("estimates again from epoch %d (%d epochs coasted in all)",
                              core.last_epoch, core.coasted)
-            coasting = core.last_real_epoch < core.last_epoch
+            coasting = lag >= LOG_AFTER or (coasting and lag > 0)
             for cmd in cmds:
                 pubs[cmd.mobile].put(messages.encode(cmd))
                 state["commands"] += 1
