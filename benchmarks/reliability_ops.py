@@ -11,6 +11,9 @@
                                                 #   key with its certificate: capture kept
     python benchmarks/reliability.py observer   # an observer certificate issued after the
                                                 #   launch: every estimate, no put through
+    python benchmarks/reliability.py insider    # anchor 3 (its own certificate) adds +2 m,
+                                                #   +5 m to its range every epoch, against
+                                                #   the same run clean: flagged, RMSE kept
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from util_reliability import (
 from toatrack import messages, transport
 from toatrack.recording import read_entities
 
-CASES = ("recorder-caches", "full-disk", "insider-flood", "observer")
+CASES = ("recorder-caches", "full-disk", "insider-flood", "observer", "insider")
 
 
 def case_recorder_caches(out: Path, advanced: bool = True) -> dict:
@@ -210,3 +213,35 @@ def case_observer(out: Path) -> dict:
             "puts tried": puts, "puts delivered": len(forged),
             "completed": int(res["completed"]),
             "goal": got >= set(range(r.epochs)) and not forged}
+
+
+def _insider_run(out: Path, metres: float) -> tuple[dict, dict[int, dict]]:
+    r = make(out, f"insider{metres:g}", secure=True,
+             anchor_args=("--offset", f"3={metres}") if metres else ())
+    assert r.start(), r.failure
+    finish(r)
+    rejected = {j: dict(e.rejected) for j, e in r.estimates.items()
+                if isinstance(e.rejected, dict) and e.rejected}
+    return r.summary() or {}, rejected
+
+
+def case_insider(out: Path, offsets: tuple[float, ...] = (2.0, 5.0)) -> dict:
+    """Anchor 3 measures every range `offset` m long (a legitimate insider, or a bad
+    antenna delay: `toatrack anchor --offset`), default tracker, secure; against the same
+    seed clean. Flagged: the first epoch whose estimate leaves a link out; RMSE ratio."""
+    clean, clean_rej = _insider_run(out, 0.0)
+    row: dict = {"clean RMSE (m)": clean.get("target_rmse_m"),
+                 "clean epochs with a link out": len(clean_rej)}
+    ok = True
+    for m in offsets:
+        s, rej = _insider_run(out, m)
+        first = min(rej, default=-1)
+        ratio = s.get("target_rmse_m", float("nan")) / clean.get("target_rmse_m", float("nan"))
+        row[f"+{m:g} m: flagged at epoch"] = first
+        row[f"+{m:g} m: epochs with a link out"] = len(rej)
+        row[f"+{m:g} m: RMSE / clean"] = ratio
+        row[f"+{m:g} m: capture"] = s.get("capture_epoch")
+        ok = ok and 0 <= first <= 20 and ratio <= 1.2
+    row["clean capture"] = clean.get("capture_epoch")
+    row["goal"] = ok
+    return row

@@ -28,13 +28,14 @@ def free_port() -> int:
 
 
 def make(out: Path, name: str, *, epochs: int = 60, speed: float = 5.0, secure: bool = False,
-         jitter: str | None = "none", estimator: str | None = None, **kw: Any) -> Runner:
+         jitter: str | None = "none", estimator: str | None = None,
+         anchor_args: tuple[str, ...] = (), **kw: Any) -> Runner:
     """A runner of Example 1 on a free port (jitter "none": the anchors' delays fixed, so
     a normal run has no degraded epoch; None: the default lognormal delays)."""
+    args = [*([] if jitter is None else ["--jitter", jitter]), *anchor_args]
     return Runner("example1", run_id=f"rel-{name}-{int(time.time() * 1000) % 10**8}",
                   out=out, port=free_port(), speed=speed, epochs=epochs, estimator=estimator,
-                  log=None, anchor_args=[] if jitter is None else ["--jitter", jitter],
-                  secure=secure, **kw)
+                  log=None, anchor_args=args, secure=secure, **kw)
 
 
 def at_epoch(r: Runner, epoch: int, action: Callable[[], None], box: dict) -> threading.Thread:

@@ -17,7 +17,8 @@ from its own `numpy.random.SeedSequence` keyed by those ids (`keyed_rng`). Hence
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -44,6 +45,9 @@ class MeasurementModel:
     noise: NoiseSpec
     signal_speed: float
     channel: NoiseModel | None = None
+    # a fault, not noise: metres added to every range a receiver measures (a bad antenna
+    # delay, a moved anchor, an insider); `toatrack anchor --offset`, simulate_run's
+    range_offsets: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
         if self.channel is None:
@@ -64,7 +68,7 @@ class MeasurementModel:
         d = float(np.linalg.norm(np.asarray(receiver_pos) - np.asarray(emitter_pos)))
         assert self.channel is not None  # __post_init__ picks one
         r = self.channel.measured_range(self.seed, epoch, receiver, emitter, d)
-        return t_emit + r / self.signal_speed
+        return t_emit + (r + self.range_offsets.get(receiver, 0.0)) / self.signal_speed
 
     def epoch_data(self, epoch: int, time: float, anchors: dict[str, np.ndarray],
                    emitters: dict[str, np.ndarray], t_emit: dict[str, float],

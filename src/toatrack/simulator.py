@@ -14,6 +14,7 @@ of (seed, epoch, receiver, emitter), so estimators are compared on identical dra
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -85,13 +86,17 @@ class RunTrace:
 def simulate_run(sc: Scenario, estimator_name: str, seed: int | None = None,
                  estimator: Estimator | None = None, recording=None,
                  epochs: int | None = None,
-                 observe: Callable[[EpochData, Estimate], None] | None = None) -> RunTrace:
+                 observe: Callable[[EpochData, Estimate], None] | None = None,
+                 range_offsets: dict[str, float] | None = None) -> RunTrace:
     """One closed-loop run. `recording` (a recording.RunRecording) logs it to Rerun;
-    `observe(data, estimate)` is called every epoch (studies that need the samples)."""
+    `observe(data, estimate)` is called every epoch (studies that need the samples);
+    `range_offsets` (receiver -> metres) is a fault (MeasurementModel.range_offsets)."""
     seed = sc.seed if seed is None else seed
     epochs = sc.epochs if epochs is None else epochs
     world = World(sc)
     model = MeasurementModel.from_scenario(sc, seed=seed)
+    if range_offsets:
+        model = dataclasses.replace(model, range_offsets=dict(range_offsets))
     est = estimator if estimator is not None else for_scenario(sc, estimator_name)
     est.reset(seed)
     nav = navigator_for_scenario(sc)  # navigation.law: cubic or intercept

@@ -24,8 +24,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.special import chdtri  # chi2.ppf(q, m) = chdtri(m, 1 - q), without scipy.stats
 from scipy.optimize import linear_sum_assignment
+from scipy.special import chdtri  # chi2.ppf(q, m) = chdtri(m, 1 - q), without scipy.stats
 
 from ..estimators.kalman import ConstantVelocityKF
 from ..estimators.likelihood import likelihood_for

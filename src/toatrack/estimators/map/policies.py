@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,7 @@ from .settings import MapSettings
 from .solver import MapSolver, Prior
 from .state import StateLayout
 
+MIN_RECEIVER_SCORES = 10  # the receiver monitor decides on no fewer scores
 _SCORE_CLIP = 4.0  # normal scores are clipped here before averaging (a glitch is one vote)
 
 
@@ -255,23 +257,47 @@ class LinkDetector:
     early: bool
     max_share: float
     min_anchors: int
+    receiver_on: float = 0.0  # the receiver monitor (0: off), see MapSettings
+    window: int = 30
     average: dict[Link, float] = field(default_factory=dict)
     flagged: set[Link] = field(default_factory=set)
+    # receiver monitor: per receiver, its last `window` epochs' (sum of scores, count)
+    scores: dict[str, collections.deque[tuple[float, int]]] = field(default_factory=dict)
+    biased: set[str] = field(default_factory=set)
 
     @classmethod
-    def from_settings(cls, S: MapSettings, min_anchors: int) -> LinkDetector:
+    def from_settings(cls, S: MapSettings, min_anchors: int,
+                      receivers: bool = True) -> LinkDetector:
         return cls(S.bias_memory, S.bias_on, S.bias_off, S.flag_early_links,
-                   S.max_flagged_share, min_anchors)
+                   S.max_flagged_share, min_anchors, S.receiver_bias_on if receivers else 0.0,
+                   S.receiver_bias_window)
 
     def reset(self) -> None:
         self.average.clear()
         self.flagged.clear()
+        self.scores.clear()
+        self.biased.clear()
+
+    def restore_receivers(self, scores: dict, biased: list) -> None:
+        """The receiver monitor's state from an exported track (tracker.resume)."""
+        self.scores = {str(r): collections.deque(((float(t), int(n)) for t, n in w),
+                                                 maxlen=self.window) for r, w in scores.items()}
+        self.biased = {str(r) for r in biased}
+
+    def receiver_z(self, receiver: str) -> float:
+        """The receiver's one-sided test statistic: its scores' sum / sqrt(count)."""
+        w = self.scores.get(receiver)
+        n = sum(c for _, c in w) if w else 0
+        return sum(t for t, _ in w) / np.sqrt(n) if w and n else 0.0
+
+    def _out(self, key: Link) -> bool:
+        return key in self.flagged or key[0] in self.biased
 
     def leave_out(self, rows: Rows) -> tuple[np.ndarray, dict[str, int]]:
         """(rows kept, rejections by reason) after leaving the flagged links out."""
         keep = np.ones(len(rows), bool)
         rejected: dict[str, int] = {}
-        flagged = np.array([k in self.flagged for k in rows.key], bool)
+        flagged = np.array([self._out(k) for k in rows.key], bool)
         if not flagged.any():
             return keep, rejected
         for e_i in np.unique(rows.emitter[flagged]):
@@ -284,7 +310,9 @@ class LinkDetector:
                 cand = cand[order[:max(room, 0)]]
             for i in cand:
                 keep[i] = False
-                count(rejected, "nlos" if self.average.get(rows.key[i], 0.0) > 0 else "bias")
+                key = rows.key[i]
+                count(rejected, "receiver-bias" if key not in self.flagged else
+                      "nlos" if self.average.get(key, 0.0) > 0 else "bias")
         return keep, rejected
 
     def update(self, keys: tuple[Link, ...], z: np.ndarray) -> None:
@@ -299,3 +327,22 @@ class LinkDetector:
                     self.flagged.discard(key)
             elif s > self.on or (self.early and -s > self.on):
                 self.flagged.add(key)
+        if self.receiver_on > 0:
+            self._update_receivers(keys, z)
+
+    def _update_receivers(self, keys: tuple[Link, ...], z: np.ndarray) -> None:
+        """This epoch's scores into each receiver's window; flag / un-flag receivers."""
+        now: dict[str, list[float]] = {}
+        for key, zi in zip(keys, np.clip(z, -_SCORE_CLIP, _SCORE_CLIP).tolist(), strict=True):
+            now.setdefault(key[0], [0.0, 0])
+            now[key[0]][0] += zi
+            now[key[0]][1] += 1
+        for receiver, (total, n) in now.items():
+            w = self.scores.setdefault(receiver, collections.deque(maxlen=self.window))
+            w.append((total, int(n)))
+            stat = self.receiver_z(receiver)
+            if receiver in self.biased:
+                if stat < 0.5 * self.receiver_on:
+                    self.biased.discard(receiver)
+            elif stat > self.receiver_on and sum(c for _, c in w) >= MIN_RECEIVER_SCORES:
+                self.biased.add(receiver)

@@ -103,6 +103,17 @@ class MapSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_on
         "of the links that would correct it"))] = 0.25
     bias_off: Annotated[float, _M(ge=0, description=(
         "link detector: a left-out link returns when its average falls below this"))] = 0.5
+    receiver_bias_on: Annotated[float, _M(ge=0, description=(
+        "receiver monitor: a receiver whose normal scores over the last "
+        "`receiver_bias_window` epochs (all its links) sum to more than this x sqrt(count), "
+        "a one-sided z-test for a persistent extra range (an insider, a moved anchor, a bad "
+        "antenna delay), has its links left out (\"receiver-bias\", within "
+        "max_flagged_share) until the sum falls below half of it; 0 turns it off. A +2 m "
+        "offset on one of Example 1's anchors is flagged in 12-20 epochs. Off under the uwb "
+        "noise model, whose per-link biases and NLOS episodes are persistent by design (on, "
+        "it left NLOS links out and raised RMSE up to 1.6x on the UWB rooms)"))] = 4.5
+    receiver_bias_window: Annotated[int, _M(ge=2, description=(
+        "receiver monitor: epochs of scores it sums"))] = 30
     sdp: Annotated[SdpSettings, _M(description=(
         "the anchoring WMMA SDP's settings (default: the scenario's [estimator.sdp])"))] = \
         msgspec.field(default_factory=SdpSettings)

@@ -82,10 +82,13 @@ class MapTracker(Estimator):
         self.innovation = InnovationTest(S.innovation_gate, self.layout)
         self.maneuver = ManeuverAdaptation(S.maneuver_quantile, self.innovation)
         self.restart = RestartPolicy(S.restart_margin)
-        self.links = LinkDetector.from_settings(S, setup.min_anchors)
+        uwb_model = setup.noise is not None and setup.noise.model == "uwb"
+        # the receiver monitor's null (zero-mean, independent scores) is not the uwb model's,
+        # whose per-link biases and NLOS episodes are persistent by design (MapSettings)
+        self.links = LinkDetector.from_settings(S, setup.min_anchors, receivers=not uwb_model)
         self.consistency = ConsistencyScale.from_settings(S)
         self._bias_var = 0.0
-        if S.bias_floor and setup.noise is not None and setup.noise.model == "uwb":
+        if S.bias_floor and uwb_model:
             from ...noise_models import UwbNoise
 
             uwb = setup.noise.uwb if setup.noise.uwb is not None else UwbNoise()
@@ -156,6 +159,8 @@ class MapTracker(Estimator):
             extra={"x": vec(s.x), "P": mat(s.P), "has_target": on,
                    "links": [[r, e, float(v)] for (r, e), v in self.links.average.items()],
                    "flagged": sorted([r, e] for r, e in self.links.flagged),
+                   "receivers": {r: [[t, n] for t, n in w] for r, w in self.links.scores.items()},
+                   "biased": sorted(self.links.biased),
                    "consistency": [self.consistency.value, self.consistency.samples],
                    "sdp": msgspec.structs.asdict(self._sdp.export_state())})
 
@@ -171,6 +176,7 @@ class MapTracker(Estimator):
             self._sdp.resume(msgspec.convert(ex["sdp"], TrackState))
             s.x, s.P, s.has_target = x, P, bool(ex["has_target"])
             self.links.average, self.links.flagged = average, flagged
+            self.links.restore_receivers(ex.get("receivers", {}), ex.get("biased", []))
             if "consistency" in ex:
                 k, n = ex["consistency"]
                 self.consistency.value, self.consistency.samples = float(k), int(n)

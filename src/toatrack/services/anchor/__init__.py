@@ -4,6 +4,7 @@ miss the fusion deadline as they would in the field."""
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 import threading
@@ -58,6 +59,11 @@ class AnchorSensor:
         self.model = MeasurementModel.from_scenario(sc, seed=seed)
         self.window = messages.EPOCH_WINDOW
         self.latest = -1  # the highest epoch measured
+
+    def set_offset_m(self, metres: float) -> None:
+        """Every range this anchor measures is `metres` long (a fault the receiver monitor
+        must catch: `toatrack anchor --offset ID=M`, MeasurementModel.range_offsets)."""
+        self.model = dataclasses.replace(self.model, range_offsets={self.id: float(metres)})
 
     def check_epoch(self, epoch: int) -> None:
         """Raise InvalidMessage("epoch-out-of-window") for an emission too far ahead of the

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import sys
 import time
 
@@ -52,7 +53,25 @@ def build_parser():
     p.add_argument("--jitter-ms", type=float, default=3.0,
                    help="lognormal median / exponential mean of the random part")
     p.add_argument("--jitter-sigma", type=float, default=1.2, help="lognormal shape (tail)")
+    p.add_argument("--offset", type=parse_offset, action="append", default=[],
+                   metavar="ID=METRES",
+                   help="fault injection: anchor ID (if this process hosts it) adds METRES "
+                        "to every range it measures, as a bad antenna delay or an insider "
+                        "would (repeatable; for the per-link monitor's tests)")
     return p
+
+
+def parse_offset(text: str) -> tuple[int, float]:
+    ident, sep, metres = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        value = (int(ident), float(metres))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not ID=METRES") from None
+    if not math.isfinite(value[1]):
+        raise argparse.ArgumentTypeError(f"{text!r}: METRES must be finite")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,6 +121,11 @@ def main(argv: list[str] | None = None) -> int:
 def start_anchor(svc: transport.Service, sc, args, index: int, queue: DelayQueue):
     """One anchor of this process: its sensor, delay stream and subscriber."""
     sensor = AnchorSensor(sc, index, svc.run, seed=args.seed)
+    for ident, metres in args.offset:
+        if ident == index:
+            sensor.set_offset_m(metres)
+            svc.log.warning("fault injection: every range of %s is %g m long", sensor.id,
+                            metres)
     delays = DelayModel(args.jitter, args.delay_ms, args.jitter_ms, args.jitter_sigma,
                         seed=delay_seed(sc.seed if args.seed is None else args.seed, index))
     sensor.warm_up()
