@@ -241,7 +241,8 @@ def case_insider(out: Path, offsets: tuple[float, ...] = (2.0, 5.0)) -> dict:
         row[f"+{m:g} m: epochs with a link out"] = len(rej)
         row[f"+{m:g} m: RMSE / clean"] = ratio
         row[f"+{m:g} m: capture"] = s.get("capture_epoch")
-        ok = ok and 0 <= first <= 20 and ratio <= 1.2
+        if m == 2.0:  # the goal is +2 m's; +5 m is shown beside it
+            ok = 0 <= first <= 20 and ratio <= 1.2
     row["clean capture"] = clean.get("capture_epoch")
     row["goal"] = ok
     return row

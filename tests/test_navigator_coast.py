@@ -91,16 +91,22 @@ def test_the_prediction_moves_the_target_and_the_mobiles():
                                                     + 2 * dt * u)
 
 
-def test_a_real_estimate_wins_and_re_predicts_the_present():
+def test_an_epoch_is_commanded_once_and_a_late_estimate_is_the_next_base():
+    # a second command for one epoch races the vehicle's move: fusion, which takes the
+    # commands as the mobiles' input, could hold another one than the vehicle executed
     core, world = make_core()
     for j in range(5):
         core.commands(truth_estimate(world, j), now=j * WALL + 0.03)
     for j in range(5, 10):
         assert core.coast(now=j * WALL + 0.03 + (GRACE + 0.1) * WALL)
-    late = core.commands(truth_estimate(world, 6), now=10 * WALL)  # fusion catching up
-    assert sorted({c.epoch for c in late}) == [6, 9]  # its own, and the present again
+    assert core.commands(truth_estimate(world, 6), now=10 * WALL) == []  # catching up
     assert core.last_real_epoch == 6 and core.last_epoch == 9
-    assert core.commands(truth_estimate(world, 6), now=10 * WALL) == []  # not twice
+    nxt = core.coast(now=10 * WALL + 0.03 + (GRACE + 0.1) * WALL)
+    assert [c.epoch for c in nxt] == [10]
+    assert core._predicted(10).position == pytest.approx(
+        np.asarray(truth_estimate(world, 6).position)
+        + 4 * world.scenario.epoch_interval * np.asarray(truth_estimate(world, 6).velocity))
+    assert [c.epoch for c in core.commands(truth_estimate(world, 11), now=11 * WALL)] == [11]
 
 
 def test_one_message_far_ahead_does_not_move_its_clock():

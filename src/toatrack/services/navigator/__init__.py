@@ -7,8 +7,12 @@ catching up), the navigator commands on a prediction instead of leaving every mo
 its last velocity: the last real estimate's target moved at its velocity, each mobile
 moved by the commands issued since (what the vehicle does with them), the target's
 covariance grown by the navigation spec's expected acceleration. It coasts for at most
-navigation.coast_s; a real estimate always wins (for an epoch already coasted it is
-re-commanded, and during a catch-up each older real estimate re-predicts the present).
+navigation.coast_s. A real estimate is the base of every later prediction, but an epoch
+is commanded once: a late real estimate of an epoch already coasted, or fusion's catch-up
+after a restart, commands nothing. A second command for one epoch races the vehicle's
+move, and fusion, which takes the commands as the mobiles' known input, could then hold
+another one than the vehicle executed (measured: 28-29 degraded epochs to the end of the
+run after a 3 s fusion freeze, when each catch-up estimate re-commanded the present).
 
 "Overdue" needs the run's clock, which the navigator learns from the estimates' arrival
 times (arrival - epoch x wall interval, the run's start plus fusion's latency): the lower
@@ -66,8 +70,9 @@ class NavigatorCore:
 
     def commands(self, msg: messages.EstimateMsg,
                  now: float | None = None) -> list[messages.CommandMsg]:
-        """The commands of a real estimate (none for one older than the last real one);
-        when the navigator has coasted past it, also the present epoch's, re-predicted."""
+        """The commands of a real estimate: none for one older than the last real one, and
+        none for an epoch already commanded (coasted), whose estimate only becomes the
+        base of the predictions to come."""
         if msg.epoch <= self.last_real_epoch:
             return []
         self.check_epoch(msg.epoch)
@@ -75,11 +80,10 @@ class NavigatorCore:
         self.last_real = msg
         for e in [e for e in self._issued if e < msg.epoch]:
             del self._issued[e]
-        out = self._command(msg.to_estimate())
-        if msg.epoch < self.last_epoch:  # catching up: the present from the fresher fix
-            out += self._command(self._predicted(self.last_epoch))
-        self.last_epoch = max(self.last_epoch, msg.epoch)
-        return out
+        if msg.epoch <= self.last_epoch:
+            return []
+        self.last_epoch = msg.epoch
+        return self._command(msg.to_estimate())
 
     def overdue(self, now: float) -> int | None:
         """The epoch to coast at wall time `now`, None if none is (yet) or may be."""
