@@ -67,6 +67,11 @@ class FusionCore:
         self.mobiles = list(mobiles)
         self.max_speeds = dict(max_speeds or {})
         self.commands: dict[str, dict[int, np.ndarray]] = {m: {} for m in self.mobiles}
+        # the senders' stamps: each command's, and when each mobile moved to each epoch
+        # (its phi sample's), to tell which command it executed (controls)
+        self._cmd_sent: dict[str, dict[int, float]] = {m: {} for m in self.mobiles}
+        self._moved_at: dict[str, dict[int, float]] = {m: {} for m in self.mobiles}
+        self.late_commands = 0  # commands sent after their mobile had moved on
         self._lock = threading.Lock()
         self._prev: Estimate | None = None
         self._heard: dict[str, tuple[int, np.ndarray]] = {}  # mobile -> (epoch, track)
@@ -79,23 +84,47 @@ class FusionCore:
 
     # ------------------------------------------------------------ commands
 
-    def on_command(self, mobile: str, epoch: int, velocity: Iterable[float]) -> None:
+    def on_command(self, mobile: str, epoch: int, velocity: Iterable[float],
+                   sent: float | None = None) -> None:
+        """A command for `epoch` (applied by the vehicle over [epoch, epoch + 1] if it came
+        before the vehicle moved on); `sent`: its sender's stamp."""
         v = np.asarray(velocity, dtype=float)
         with self._lock:
             if mobile in self.commands:
                 self.commands[mobile][epoch] = v
+                if sent:  # 0: not stamped
+                    self._cmd_sent[mobile][epoch] = float(sent)
+
+    def on_moved(self, mobile: str, epoch: int, sent: float) -> None:
+        """Mobile `mobile` reported its phi sample of `epoch`, stamped `sent`: it had moved
+        to its epoch-`epoch` position by then."""
+        with self._lock:
+            if mobile in self._moved_at and sent:
+                self._moved_at[mobile].setdefault(epoch, float(sent))
+
+    def in_time(self, mobile: str, epoch: int) -> bool:
+        """Was the command for `epoch` sent before the vehicle moved on to epoch + 1? By
+        the senders' stamps, not by the order fusion heard them (a frozen or restarted
+        fusion hears everything at once); unknown stamps: yes."""
+        sent = self._cmd_sent[mobile].get(epoch)
+        moved = self._moved_at[mobile].get(epoch + 1)
+        return sent is None or moved is None or sent <= moved
 
     def controls(self, epoch: int) -> dict[str, np.ndarray]:
-        """Velocity each mobile executed over [epoch-1, epoch]: the command issued at epoch-1,
-        or the last earlier one it held."""
+        """Velocity each mobile executed over [epoch-1, epoch]: the command issued at epoch-1
+        if it was in time, or the last earlier one it held."""
         out = {}
         with self._lock:
             for m, cmds in self.commands.items():
-                older = [e for e in cmds if e <= epoch - 1]
-                if older:
-                    out[m] = cmds[max(older)]
-                for e in [e for e in cmds if e < epoch - COMMAND_MEMORY]:
-                    del cmds[e]
+                for e in sorted((e for e in cmds if e <= epoch - 1), reverse=True):
+                    if self.in_time(m, e):
+                        out[m] = cmds[e]
+                        break
+                    if e == epoch - 1:
+                        self.late_commands += 1
+                for table in (cmds, self._cmd_sent[m], self._moved_at[m]):
+                    for e in [e for e in table if e < epoch - COMMAND_MEMORY]:
+                        del table[e]
         return out
 
     def _cap(self, k: str, u: np.ndarray | None) -> np.ndarray:
@@ -114,7 +143,7 @@ class FusionCore:
         the last estimate; None: cold). The statuses are gated until the track agrees with
         prior-free fixes. Returns why it started cold, or None."""
         for c in commands:
-            self.on_command(c.mobile, c.epoch, c.velocity)
+            self.on_command(c.mobile, c.epoch, c.velocity, c.sent)
         why = None
         if state is not None:
             try:

@@ -170,6 +170,8 @@ class FusionNode:
 
     def on_toa(self, msg: messages.Toa, _s: object = None) -> None:
         asm = self.asm
+        if msg.receiver in self.core.commands:  # before the epoch can close on it
+            self.core.on_moved(msg.receiver, msg.epoch, msg.sent)
         with self.lock:
             new = msg.epoch not in asm.pending
             verdict = asm.add(msg.epoch, msg.sample())
@@ -209,20 +211,14 @@ class FusionNode:
         with self.lock:
             expected = self.asm.expected_epoch()
             now_epoch = self.clock_epoch()
-            moved = self.asm.mobile_epochs.get(msg.mobile, -1)
         err = messages.out_of_window(msg.epoch, expected, self.asm.window)
         if err is not None:
             raise err
         if now_epoch is not None and msg.epoch > now_epoch + HOLD_EPOCHS:
             raise messages.InvalidMessage("ahead-of-clock",
                                           f"epoch {msg.epoch}, the run is at {now_epoch}")
-        if moved > msg.epoch:
-            # the mobile had already reported a later epoch (its phi sample): it had moved
-            # on with the command it held and dropped this one (a restarted fusion's
-            # catch-up estimates make such)
-            self.svc.counters.count_late(messages.COMMAND)
-            return
-        self.core.on_command(msg.mobile, msg.epoch, msg.velocity)
+        # whether the vehicle executed it is decided by the stamps (FusionCore.controls)
+        self.core.on_command(msg.mobile, msg.epoch, msg.velocity, msg.sent)
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -281,6 +277,7 @@ class FusionNode:
                    reacquired=core.reacquired[-10:],
                    disrupted=core.disrupted_epochs(),
                    disrupted_reasons=dict(core.disrupted), recovered=core.recovered,
+                   late_commands=core.late_commands,
                    resumed_from=core.resumed_from, link_drops=self.link_drops,
                    stalls=[round(s, 3) for _, s in self.watch.stalls],
                    republished=self.out.done, startup=self.startup,
@@ -341,6 +338,8 @@ class FusionNode:
         added = 0
         with self.lock:
             for t in toas:
+                if t.receiver in self.core.commands:
+                    self.core.on_moved(t.receiver, t.epoch, t.sent)
                 if self.asm.add(t.epoch, t.sample(), stamp=t.sent) == "accepted":
                     added += 1
             upto = max([since, *(t.epoch for t in toas)])
