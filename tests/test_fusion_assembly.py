@@ -79,22 +79,24 @@ def test_fusion_controls_hold_the_last_command():
     np.testing.assert_allclose(core.controls(3)["mobile/0"], [0.3, 0.0])
 
 
-def test_fusion_takes_the_command_the_vehicle_executed_by_the_stamps_not_the_order():
+@pytest.mark.parametrize("command_first", [True, False])
+def test_fusion_takes_the_command_the_vehicle_executed_by_the_stamps_not_the_order(
+        command_first):
     # a frozen or restarted fusion hears a burst: the command for epoch 2 and the
     # mobile's epoch-3 sample in either order; the stamps say whether it was in time
-    for order in ("command first", "sample first"):
-        core = FusionCore(estimator=None, epoch_interval=1.0, mobiles=["mobile/0"])
-        core.on_command("mobile/0", 1, [0.1, 0.0], sent=10.0)
-        core.on_moved("mobile/0", 2, 11.0)
-        late = lambda: core.on_command("mobile/0", 2, [0.5, 0.5], sent=12.3)  # noqa: E731
-        moved = lambda: core.on_moved("mobile/0", 3, 12.0)  # noqa: E731
-        for f in ((late, moved) if order == "command first" else (moved, late)):
-            f()
-        np.testing.assert_allclose(core.controls(3)["mobile/0"], [0.1, 0.0])  # held
-        assert core.late_commands == 1
-        core.on_command("mobile/0", 3, [0.0, 0.4], sent=12.9)
-        core.on_moved("mobile/0", 4, 13.0)
-        np.testing.assert_allclose(core.controls(4)["mobile/0"], [0.0, 0.4])  # in time
+    core = FusionCore(estimator=None, epoch_interval=1.0, mobiles=["mobile/0"])
+    core.on_command("mobile/0", 1, [0.1, 0.0], sent=10.0)
+    core.on_moved("mobile/0", 2, 11.0)
+    if command_first:
+        core.on_command("mobile/0", 2, [0.5, 0.5], sent=12.3)
+    core.on_moved("mobile/0", 3, 12.0)
+    if not command_first:
+        core.on_command("mobile/0", 2, [0.5, 0.5], sent=12.3)
+    np.testing.assert_allclose(core.controls(3)["mobile/0"], [0.1, 0.0])  # held
+    assert core.late_commands == 1
+    core.on_command("mobile/0", 3, [0.0, 0.4], sent=12.9)
+    core.on_moved("mobile/0", 4, 13.0)
+    np.testing.assert_allclose(core.controls(4)["mobile/0"], [0.0, 0.4])  # in time
 
 
 @pytest.fixture(scope="module")
