@@ -31,8 +31,12 @@ from ... import messages, model
 from ...navigation import navigator_for_scenario
 from ...scenario import Scenario
 
-GRACE = 0.7  # wall intervals after its usual arrival that an estimate is overdue (the
-# mobile moves on at 1.0, so a coasted command still lands in time)
+# wall intervals after its usual arrival that an estimate is overdue. The vehicle moves on
+# at ~1.0 (the next emission), and a coasted command must be there well before: a command
+# that crosses the move in flight is one fusion (by the stamps) thinks in time and the
+# vehicle never applied. 0.7 left ~30 ms at 5x and lost the mobile's track in 2 of 3 runs
+# after a 3 s fusion freeze; an estimate later than this is not lost, only not commanded
+GRACE = 0.35
 OFFSETS = 32  # arrival offsets the clock keeps
 MIN_OFFSETS = 3  # arrivals seen before the clock is trusted (coasting starts)
 
