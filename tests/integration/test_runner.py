@@ -108,15 +108,17 @@ def test_sigterm_to_the_runner_leaves_a_complete_recording(tmp_path):
     assert_nothing_left(pids, port)
 
 
-def test_sigkill_to_the_runner_leaves_no_orphan(tmp_path):
+@pytest.mark.parametrize("mode", ["parallel", "zygote"])
+def test_sigkill_to_the_runner_leaves_no_orphan(tmp_path, mode):
     log = tmp_path / "cli-kill" / "launch.log"
-    proc, port = launch(tmp_path, "cli-kill", "--epochs", "200", "--speed", "5")
+    proc, port = launch(tmp_path, "cli-kill", "--epochs", "200", "--speed", "5",
+                        "--start-mode", mode)
     pids: set[int] = set()
     try:
         wait_for_line(log, "clock starts")
         time.sleep(1.0)
-        pids = child_pids(log)
-        assert len(pids) == 21
+        pids = child_pids(log)  # the services' and, in zygote mode, the zygote's
+        assert len(pids) == 21 + (mode == "zygote"), log.read_text()[-3000:]
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         # SIGTERM by PDEATHSIG; whatever is stuck then ends at its exit deadline (the

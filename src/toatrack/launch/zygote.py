@@ -17,6 +17,7 @@ output pipe passed as SCM_RIGHTS): {"argv": [...], "env": {...}} -> {"pid": N} o
 
 from __future__ import annotations
 
+import atexit
 import gc
 import importlib
 import json
@@ -37,6 +38,12 @@ PRELOAD = tuple(f"toatrack.services.{s}.__main__" for s in
                 ("router", "target", "anchor", "mobile", "navigator", "fusion", "recorder"))
 SERVICE_MODULE = "toatrack.services."
 REPARENT_WAIT_S = 2.0  # a forked service waits this long at most to be the runner's child
+# the dispositions a new interpreter starts with, so a forked service is as a spawned one:
+# Python ignores SIGPIPE and SIGXFSZ, so that a write to a pipe nobody reads (the output
+# pipe of a SIGKILLed runner) raises EPIPE instead of killing the process
+FRESH_SIGNALS = ((signal.SIGTERM, signal.SIG_DFL), (signal.SIGCHLD, signal.SIG_DFL),
+                 (signal.SIGINT, signal.default_int_handler),
+                 (signal.SIGPIPE, signal.SIG_IGN), (signal.SIGXFSZ, signal.SIG_IGN))
 
 
 def set_child_subreaper() -> bool:
@@ -152,7 +159,8 @@ class Zygote:
 def _run_service(argv: list[str], env: dict[str, str], out_fd: int, parent: int,
                  control: int) -> None:
     """In the forked service: its own session and process group, its output on the pipe,
-    the runner as its parent, then the service's main. Never returns."""
+    a new interpreter's signal dispositions, the runner as its parent, then the service's
+    main, and at its end the atexit handlers. Never returns."""
     code = 1
     try:
         os.close(control)  # the zygote's end: only the zygote may hold it
@@ -163,8 +171,8 @@ def _run_service(argv: list[str], env: dict[str, str], out_fd: int, parent: int,
         devnull = os.open(os.devnull, os.O_RDONLY)
         os.dup2(devnull, 0)
         os.close(devnull)
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGCHLD, signal.SIGPIPE):
-            signal.signal(sig, signal.SIG_DFL)
+        for sig, disposition in FRESH_SIGNALS:
+            signal.signal(sig, disposition)
         end = time.monotonic() + REPARENT_WAIT_S
         while os.getppid() != parent and time.monotonic() < end:
             time.sleep(0.001)
@@ -182,6 +190,7 @@ def _run_service(argv: list[str], env: dict[str, str], out_fd: int, parent: int,
 
         traceback.print_exc()
     finally:
+        atexit._run_exitfuncs()  # as an interpreter's exit does (Rerun's flush, logging's)
         for stream in (sys.stdout, sys.stderr):
             try:
                 stream.flush()
