@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from toatrack.launch.plan import DEFAULT_START_MODE
 from toatrack.recording import verify
 from toatrack.transport import RECORDER_EXIT_DEADLINE_S
 
@@ -84,7 +85,7 @@ def test_launch_completes_and_prints_the_summary(tmp_path):
         assert "[fusion] " in log and "[anchor-14] " in log  # prefixed service lines
     finally:
         reap(proc, pids, port)
-    assert len(pids) == 21
+    assert len(pids) == 21 + (DEFAULT_START_MODE == "zygote")  # and the zygote's
     assert_nothing_left(pids, port)
 
 

@@ -48,15 +48,11 @@ from ..estimators import default_name, names
 from ..scenario import ScenarioError
 from ..services.anchor import JITTERS
 from .base import EXIT_INCOMPLETE, EXIT_USAGE, RECORD, LaunchError, default_run_id, signal_name
-from .plan import START_BASE_S, START_MODES, START_PER_PROCESS_S
+from .plan import DEFAULT_START_MODE, START_BASE_S, START_MODES, START_PER_PROCESS_S
 from .runner import Runner
 
 if TYPE_CHECKING:
     from ..console import Console
-
-# not "zygote" (2.3x faster to the first estimate): a SIGKILLed runner's forked recorder
-# leaves its recording without a footer (README, start-up)
-DEFAULT_START_MODE = "parallel"
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -131,10 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
                         f"({START_BASE_S:g} s + {START_PER_PROCESS_S:g} s per process) times "
                         "the load average per core (1 to 8)")
     p.add_argument("--start-mode", choices=START_MODES, default=DEFAULT_START_MODE,
-                   help="how the processes start: 'zygote' forks each service from one "
-                        "interpreter that did the shared imports; 'parallel' runs a new "
-                        "interpreter for each at once; 'staged' stage by stage (default "
-                        "%(default)s)")
+                   help="how the processes start: 'zygote' (default) forks each service "
+                        "from one interpreter that did the shared imports (2.3x faster to "
+                        "the first estimate, half the memory); 'parallel' runs a new "
+                        "interpreter for each at once; 'staged' stage by stage")
     p.add_argument("--json", action="store_true",
                    help="print the whole summary.json instead of the short table")
     p.add_argument("--view", action="store_true",

@@ -16,6 +16,9 @@ from .base import LaunchError, default_run_id, port_in_use
 from .runplan import RunPlan
 
 START_MODES = ("parallel", "staged", "zygote")
+# every service forked from one interpreter that did the shared imports (launch.zygote):
+# 2.3x faster to the first estimate than "parallel", half the memory (README, start-up)
+DEFAULT_START_MODE = "zygote"
 # the start-up deadline when none is given: a base plus a share per process, times the
 # machine's load per core (two cores at load 14-28 start 21 processes in 30-120 s: a fixed
 # 30 s failed launches there), at most LOAD_FACTOR_MAX times
@@ -44,7 +47,7 @@ def make_plan(scenario: str = "example1", *, run_id: str | None = None,
               anchor_args: list[str] | None = None, recorder_args: list[str] | None = None,
               own_router: bool = True, secure: bool = False,
               secure_mode: str = transport.SECURE_CLIENT, anchors_per_process: int = 1,
-              start_mode: str = "parallel", start_timeout: float | None = None,
+              start_mode: str = DEFAULT_START_MODE, start_timeout: float | None = None,
               check_port: bool = False, secure_options: dict | None = None) -> RunPlan:
     """The plan of one run; raises ScenarioError, ValueError, LaunchError or
     security.SecurityError for what cannot run (nothing has started then)."""

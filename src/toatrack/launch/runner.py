@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Literal, TextIO
 
 from .. import transport
-from .plan import make_plan
+from .plan import DEFAULT_START_MODE, make_plan
 from .supervise import Supervisor
 
 
@@ -41,7 +41,7 @@ class Runner(Supervisor):
                  log: TextIO | None | Literal["stderr"] | Callable[[str], None] = "stderr",
                  log_level: str = "INFO", grace_s: float = 5.0, own_router: bool = True,
                  secure: bool = False, secure_mode: str = transport.SECURE_CLIENT,
-                 anchors_per_process: int = 1, start_mode: str = "parallel",
+                 anchors_per_process: int = 1, start_mode: str = DEFAULT_START_MODE,
                  start_timeout: float | None = None, supervise: bool = True,
                  check_port: bool = False, secure_options: dict | None = None) -> None:
         plan = make_plan(scenario, run_id=run_id, out=out, port=port, speed=speed,
