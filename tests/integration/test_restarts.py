@@ -117,18 +117,20 @@ def test_mobile_killed_resumes_where_it_stood(make_runner):
     after = [j for j in seen if j > k]
     assert after, ("the restarted mobile never emitted", log_of(r))
     step = r.sc.mobiles[0].max_speed * r.sc.epoch_interval
+    c = r.children["mobile-0"]
+    assert c.history == [box["pid"], c.proc.pid] and c.proc.pid != box["pid"]  # for real
     # no jump: consecutive emissions the runner heard are at most one epoch of motion per
     # epoch apart (a gap elsewhere is a message the loaded runner dropped), and across the
     # restart, however many epochs it missed, at most one epoch of motion (it stood still;
     # one more if the runner dropped the first emission after it): a restart from its start
-    # would jump ~10 m here
+    # would jump ~10 m here. A mobile forked by the zygote is back within 0.2-0.3 s, before
+    # its next epoch or the one after (no gap, or one of 2): the no-jump check covers that
     pairs = list(zip(seen, seen[1:], strict=False))
     jumps = {b: math.dist(truth[a], truth[b]) - (b - a) * step for a, b in pairs}
     assert max(jumps.values()) <= 1e-6, {b: round(v, 3) for b, v in jumps.items() if v > 1e-6}
-    restart = [(a, b) for a, b in pairs if b - a > 1 and a >= k - 3]
-    assert restart, (k, pairs)  # it did miss epochs (killed for real)
-    a, b = max(restart, key=lambda p: p[1] - p[0])
-    assert b - a > 2 and math.dist(truth[a], truth[b]) <= step + 1e-6, (a, b)
+    a, b = max([(a, b) for a, b in pairs if a >= k - 3], key=lambda p: p[1] - p[0])
+    if b - a > 2:
+        assert math.dist(truth[a], truth[b]) <= step + 1e-6, (a, b)
     # and fusion re-acquired it: no "ok" mobile estimate off by more than 3 sigma or 2 m
     # (measured after a restart: <= 0.66 m; before the re-acquisition, 9-11 m: its
     # dead-reckoned track drifted along commands the dead vehicle never executed)
