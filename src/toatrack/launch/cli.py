@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the load average per core (1 to 8)")
     p.add_argument("--start-mode", choices=START_MODES, default=DEFAULT_START_MODE,
                    help="how the processes start: 'zygote' (default) forks each service "
-                        "from one interpreter that did the shared imports (2.3x faster to "
+                        "from one interpreter that did the shared imports (2-3x faster to "
                         "the first estimate, half the memory); 'parallel' runs a new "
                         "interpreter for each at once; 'staged' stage by stage")
     p.add_argument("--json", action="store_true",

@@ -17,7 +17,7 @@ from .runplan import RunPlan
 
 START_MODES = ("parallel", "staged", "zygote")
 # every service forked from one interpreter that did the shared imports (launch.zygote):
-# 2.3x faster to the first estimate than "parallel", half the memory (README, start-up)
+# 2-3x faster to the first estimate than "parallel", half the memory (README, start-up)
 DEFAULT_START_MODE = "zygote"
 # the start-up deadline when none is given: a base plus a share per process, times the
 # machine's load per core (two cores at load 14-28 start 21 processes in 30-120 s: a fixed
