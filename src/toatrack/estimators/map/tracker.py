@@ -88,7 +88,7 @@ class MapTracker(Estimator):
         self.links = LinkDetector.from_settings(S, setup.min_anchors, receivers=not uwb_model)
         self.consistency = ConsistencyScale.from_settings(S)
         self._bias_var = 0.0
-        if S.bias_floor and uwb_model:
+        if S.bias_floor and uwb_model and setup.noise is not None:
             from ...noise_models import UwbNoise
 
             uwb = setup.noise.uwb if setup.noise.uwb is not None else UwbNoise()
