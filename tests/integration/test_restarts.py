@@ -53,11 +53,11 @@ def errors(r, emitter: str, ok_only: bool = True) -> dict[int, float]:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "issue 15.1 still open: the resume works (no epoch without an estimate, 1 degraded "
-    "after it is back) but one catch-up epoch is 4.6 sigma off (0.88-0.96 m at epoch 26 in "
-    "3 of 3 runs on 2026-12-22, before and after the map merge) and late epochs of the "
-    "run exceed 3x the first 15 epochs' RMS; benchmarks/reliability.py resume: RMSE 1.79x "
-    "the clean run, capture 19 epochs later (no commands while fusion is down)"))
+    "issue 15.1 still open: no epoch missing and <= 3 degraded after fusion is back now "
+    "hold, but one epoch after the restart exceeds 3x the first 15 epochs' RMS (0.70 m "
+    "against 0.57 m at epoch 78 on 2026-12-22, after the navigator's coasting and the "
+    "stamped commands; before them 0.88-0.96 m at epoch 26); reliability.py resume: "
+    "RMSE 1.00-1.23x the clean run, capture 29-48 against 28"))
 def test_fusion_killed_resumes_its_track(make_runner):
     """The default tracker in the default (secure) mode: the restarted fusion resumes the
     track state its predecessor published (services/fusion/track.py), estimates the epochs
