@@ -99,6 +99,43 @@ def test_fusion_takes_the_command_the_vehicle_executed_by_the_stamps_not_the_ord
     np.testing.assert_allclose(core.controls(4)["mobile/0"], [0.0, 0.4])  # in time
 
 
+def test_fusion_takes_the_command_the_mobile_says_it_moved_with():
+    # the command for epoch 2 was sent (12.3) before the vehicle moved to epoch 3 (12.5)
+    # but reached it after, in flight: the stamps say "in time", the vehicle held
+    # epoch 1's; its phi sample says so and fusion believes the vehicle
+    core = FusionCore(estimator=None, epoch_interval=1.0, mobiles=["mobile/0"])
+    core.on_command("mobile/0", 1, [0.1, 0.0], sent=10.0)
+    core.on_command("mobile/0", 2, [0.5, 0.5], sent=12.3)
+    core.on_moved("mobile/0", 3, 12.5, applied=1)
+    np.testing.assert_allclose(core.controls(3)["mobile/0"], [0.1, 0.0])
+    assert core.late_commands == 1
+    core.on_moved("mobile/0", 4, 13.5, applied=-1)  # stood still (a restarted vehicle)
+    assert "mobile/0" not in core.controls(4)
+    core.on_moved("mobile/0", 5, 14.5, applied=4)  # a command fusion never heard:
+    core.on_command("mobile/0", 3, [0.0, 0.3], sent=13.0)  # judged by the stamps
+    np.testing.assert_allclose(core.controls(5)["mobile/0"], [0.0, 0.3])
+
+
+def test_the_mobile_reports_the_command_it_moved_with(sc):
+    target = TargetEmitter(sc, "r")
+    node = MobileNode(sc, 0, "r")
+
+    def command(j):
+        node.on_command(messages.CommandMsg(run="r", epoch=j, mobile="mobile/0",
+                                            velocity=[0.1 * j, 0.0], speed=0.0, heading=0.0,
+                                            mode="capture", range_estimate=1.0))
+
+    applied = []
+    for j in range(6):
+        applied.append(node.on_target(target.emission(j))[1].applied)
+        if j != 2:  # no command at epoch 2: epoch 1's is held over [2, 3]
+            command(j)
+    assert applied == [-1, 0, 1, 1, 3, 4]
+    own, _ = node.on_target(target.emission(5 + 1))
+    node.resume(own)  # restarted: it stands still until a command comes
+    assert node.on_target(target.emission(8))[1].applied == -1
+
+
 @pytest.fixture(scope="module")
 def sc():
     return load_scenario("example1")

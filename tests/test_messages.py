@@ -6,6 +6,7 @@ import logging
 import math
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 
@@ -64,7 +65,7 @@ def _mutate(msg, **changes):
     d = msgpack.unpackb(m.encode(msg))
     for k, v in changes.items():
         if v is KeyError:
-            del d[k]
+            d.pop(k, None)
         else:
             d[k] = v
     return msgpack.packb(d)
@@ -191,6 +192,26 @@ def test_receiver_kind_and_position_agree(receiver, pos, dim, reason):
         m.decode_sample(key, payload, RUN, dim)
 
 
+@pytest.mark.parametrize("receiver,pos,applied,ok", [
+    ("mobile/0", None, 2, True),   # moved from epoch 2 to 3 with epoch 2's command
+    ("mobile/0", None, 0, True),   # held epoch 0's
+    ("mobile/0", None, -1, True),  # stood still
+    ("mobile/0", None, 3, False),  # a command for its own epoch cannot have moved it there
+    ("mobile/0", None, -2, False),
+    ("mobile/0", None, "2", False),
+    ("anchor/2", [4.0, 5.0], 1, False),  # an anchor moves with no command
+])
+def test_a_mobile_says_which_command_it_moved_with(receiver, pos, applied, ok):
+    payload = _mutate(toa(receiver, pos), applied=applied)
+    if ok:
+        assert m.decode(m.TOA, payload, RUN, 2).applied == applied
+    else:
+        with pytest.raises(m.InvalidMessage) as exc:
+            m.decode(m.TOA, payload, RUN, 2)
+        assert exc.value.reason in ("bad-value", "wrong-type")
+    assert m.decode(m.TOA, m.encode(toa(receiver, pos)), RUN, 2).applied is msgspec.UNSET
+
+
 def test_out_of_window():
     assert m.out_of_window(10 + m.EPOCH_WINDOW, 10) is None
     err = m.out_of_window(11 + m.EPOCH_WINDOW, 10)
@@ -279,12 +300,13 @@ def test_receive_counts_by_key_kind_and_handler_errors_once(caplog):
 def _old_encoding(msg) -> bytes:
     """The bytes the hand-written (pre-msgspec) encoder made: every dataclass field in
     declaration order, `v` last (git show 7647649:src/toatrack/messages.py)."""
-    d = {f: getattr(msg, f) for f in msg.__struct_fields__ if f not in OPTIONAL_ESTIMATE}
+    d = {f: getattr(msg, f) for f in msg.__struct_fields__ if f not in OPTIONAL_FIELDS}
     d["v"] = 1
     return msgpack.packb(d, use_bin_type=True)
 
 
 OPTIONAL_ESTIMATE = ("position_cov", "mobiles_cov", "sdp_position", "sdp_mobiles", "rejected")
+OPTIONAL_FIELDS = (*OPTIONAL_ESTIMATE, "applied")  # added since, left out when unset
 
 
 @pytest.mark.parametrize("make", ALL)

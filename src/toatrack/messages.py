@@ -350,6 +350,11 @@ class Toa(_Message):
         description="an anchor's known position (m); null for a mobile sensor, whose "
                     "position is estimated")]
     sent: Sent = 0.0
+    applied: Annotated[int, Meta(ge=-1, lt=MAX_EPOCH, description=(
+        "a mobile sensor's phi sample: the epoch of the command whose velocity it moved "
+        "with from epoch - 1 to epoch (-1: none, it stood still); absent from an anchor, "
+        "or from a mobile that does not say (fusion then judges by the stamps)"))] | \
+        UnsetType = UNSET
 
     kind: ClassVar[str] = TOA
     owner: ClassVar[str] = "receiver"  # then the emitter
@@ -366,6 +371,13 @@ class Toa(_Message):
         if not anchor and self.receiver_position is not None:
             raise InvalidMessage("bad-value", f"{self.receiver} must send receiver_position "
                                               "null")
+        if _present(self.applied):
+            if anchor:
+                raise InvalidMessage("bad-value", f"{self.receiver} is an anchor: it moves "
+                                                  "with no command (applied)")
+            if self.applied >= self.epoch:
+                raise InvalidMessage("bad-value", f"applied {self.applied}: a command for "
+                                                  f"epoch {self.epoch} or later moved it there")
 
 
 def _floats(x) -> list[float]:

@@ -71,6 +71,8 @@ class FusionCore:
         # (its phi sample's), to tell which command it executed (controls)
         self._cmd_sent: dict[str, dict[int, float]] = {m: {} for m in self.mobiles}
         self._moved_at: dict[str, dict[int, float]] = {m: {} for m in self.mobiles}
+        # what each mobile said it moved with to each epoch (Toa.applied; -1: stood still)
+        self._applied: dict[str, dict[int, int]] = {m: {} for m in self.mobiles}
         self.late_commands = 0  # commands sent after their mobile had moved on
         self._lock = threading.Lock()
         self._prev: Estimate | None = None
@@ -95,12 +97,16 @@ class FusionCore:
                 if sent:  # 0: not stamped
                     self._cmd_sent[mobile][epoch] = float(sent)
 
-    def on_moved(self, mobile: str, epoch: int, sent: float) -> None:
+    def on_moved(self, mobile: str, epoch: int, sent: float, applied: int | None = None
+                 ) -> None:
         """Mobile `mobile` reported its phi sample of `epoch`, stamped `sent`: it had moved
-        to its epoch-`epoch` position by then."""
+        to its epoch-`epoch` position by then, with the command for epoch `applied` (-1:
+        none; None: not said)."""
         with self._lock:
             if mobile in self._moved_at and sent:
                 self._moved_at[mobile].setdefault(epoch, float(sent))
+            if mobile in self._applied and applied is not None:
+                self._applied[mobile].setdefault(epoch, int(applied))
 
     def in_time(self, mobile: str, epoch: int) -> bool:
         """Was the command for `epoch` sent before the vehicle moved on to epoch + 1? By
@@ -111,18 +117,25 @@ class FusionCore:
         return sent is None or moved is None or sent <= moved
 
     def controls(self, epoch: int) -> dict[str, np.ndarray]:
-        """Velocity each mobile executed over [epoch-1, epoch]: the command issued at epoch-1
-        if it was in time, or the last earlier one it held."""
+        """Velocity each mobile executed over [epoch-1, epoch]: the command it says it moved
+        with (its phi Toa's `applied`), else the command issued at epoch-1 if it was in
+        time by the stamps, or the last earlier one it held. None moved with: absent."""
         out = {}
         with self._lock:
             for m, cmds in self.commands.items():
-                for e in sorted((e for e in cmds if e <= epoch - 1), reverse=True):
-                    if self.in_time(m, e):
-                        out[m] = cmds[e]
-                        break
-                    if e == epoch - 1:
-                        self.late_commands += 1
-                for table in (cmds, self._cmd_sent[m], self._moved_at[m]):
+                said = self._applied[m].get(epoch)
+                if said is not None and (said == -1 or said in cmds):
+                    if said >= 0:
+                        out[m] = cmds[said]
+                    self.late_commands += said != epoch - 1 and epoch - 1 in cmds
+                else:
+                    for e in sorted((e for e in cmds if e <= epoch - 1), reverse=True):
+                        if self.in_time(m, e):
+                            out[m] = cmds[e]
+                            break
+                        if e == epoch - 1:
+                            self.late_commands += 1
+                for table in (cmds, self._cmd_sent[m], self._moved_at[m], self._applied[m]):
                     for e in [e for e in table if e < epoch - COMMAND_MEMORY]:
                         del table[e]
         return out

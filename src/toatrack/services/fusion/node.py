@@ -171,7 +171,8 @@ class FusionNode:
     def on_toa(self, msg: messages.Toa, _s: object = None) -> None:
         asm = self.asm
         if msg.receiver in self.core.commands:  # before the epoch can close on it
-            self.core.on_moved(msg.receiver, msg.epoch, msg.sent)
+            self.core.on_moved(msg.receiver, msg.epoch, msg.sent,
+                               msg.applied if isinstance(msg.applied, int) else None)
         with self.lock:
             new = msg.epoch not in asm.pending
             verdict = asm.add(msg.epoch, msg.sample())

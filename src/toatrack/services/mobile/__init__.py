@@ -3,7 +3,8 @@ own signal and measures the target's (phi, eq. 3).
 
 Kinematics match the offline simulator exactly: z_0 = start and, when the target's epoch j
 emission arrives, z_j = z_{j-1} + dT cap(u_{j-1}) with u_{j-1} the command issued for epoch
-j-1's estimate; a command that is late is not waited for, the last one is held.
+j-1's estimate; a command that is late is not waited for, the last one is held. Its phi
+Toa says which command it moved with (`applied`), so fusion need not guess from stamps.
 
 Restarted mid-run, the vehicle is where it stood when its controller died, not at its
 start: `resume` takes its last emission (kept by the run's store, services/state.py). A
@@ -40,6 +41,7 @@ class MobileNode:
         self.epoch = -1  # the epoch whose position the vehicle holds
         self.commands: dict[int, np.ndarray] = {}
         self.held = 0  # epochs moved on a held (late or missing) command
+        self.applied = -1  # the epoch of the command whose velocity it holds (-1: none)
         self.window = messages.EPOCH_WINDOW
         self.resumed_from: int | None = None  # epoch of the emission resumed from
         self._standing = False  # resumed: the next emission is where it stood
@@ -52,6 +54,7 @@ class MobileNode:
         with self._lock:
             self.vehicle.position = np.asarray(em.position, dtype=float).copy()
             self.vehicle.velocity = np.zeros_like(self.vehicle.position)
+            self.applied = -1
             self.epoch = int(em.epoch)
             self.resumed_from = int(em.epoch)
             self._standing = True
@@ -88,12 +91,15 @@ class MobileNode:
                 cmd = self.commands.pop(self.epoch, None)
                 if cmd is None:
                     self.held += 1
+                else:
+                    self.applied = self.epoch
                 self.vehicle.advance(cmd, self.dt)
                 self.epoch += 1
             for e in [e for e in self.commands if e < self.epoch]:
                 del self.commands[e]
             z = self.vehicle.position.copy()
             vel = self.vehicle.velocity.copy()
+            applied = self.applied
         t = j * self.dt
         own = messages.Emission(run=self.run, epoch=j, emitter=self.id,
                                 t_emit=self.model.emission_time(j, self.id, t),
@@ -101,5 +107,6 @@ class MobileNode:
                                 velocity=[float(v) for v in vel], sent=time.time())
         phi = self.model.toa(j, self.id, TARGET_ID, z, np.asarray(em.position), em.t_emit)
         toa = messages.Toa(run=self.run, epoch=j, receiver=self.id, emitter=TARGET_ID,
-                           toa=phi, receiver_position=None, sent=time.time())
+                           toa=phi, receiver_position=None, sent=time.time(),
+                           applied=applied)
         return own, toa
