@@ -16,10 +16,12 @@ import statistics
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from toatrack.estimators import default_name
 from toatrack.model import TARGET_ID
+from toatrack.simulator import resolve_study, simulate_run
 
 from .conftest import KALMAN_TUNED, log_of
 
@@ -52,18 +54,16 @@ def errors(r, emitter: str, ok_only: bool = True) -> dict[int, float]:
     return out
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "issue 15.1 still open: no epoch missing and <= 3 degraded after fusion is back now "
-    "hold, but one epoch after the restart exceeds 3x the first 15 epochs' RMS (0.70 m "
-    "against 0.57 m at epoch 78 on 2026-12-22, after the navigator's coasting and the "
-    "stamped commands; before them 0.88-0.96 m at epoch 26); reliability.py resume: "
-    "RMSE 1.00-1.23x the clean run, capture 29-48 against 28"))
 def test_fusion_killed_resumes_its_track(make_runner):
     """The default tracker in the default (secure) mode: the restarted fusion resumes the
     track state its predecessor published (services/fusion/track.py), estimates the epochs
     it missed from the samples the store kept, and goes on as if nothing had happened: no
-    epoch without an estimate, at most 3 degraded after it is back, no "ok" estimate more
-    than 3 sigma off (issue 15.1)."""
+    epoch without an estimate, at most 3 degraded after it is back, and its target errors
+    after the kill those of the same run without the fault (the offline simulation of the
+    same scenario and seed, which the distributed run reproduces sample for sample with
+    anchor jitter off): RMSE within 1.2x, no epoch more than 3 sigma (that run's RMS)
+    worse than it (issue 15.1). The clean run itself is 3.7x its first 15 epochs' RMS
+    off at epoch 78 (0.70 m), so neither those epochs nor its RMS bound one epoch."""
     epochs = 80
     r = make_runner(scenario="example1", run_id="kill-fusion", speed=5.0, epochs=epochs,
                     secure=True, anchor_args=["--jitter", "none"], overrides=KALMAN_TUNED)
@@ -84,15 +84,21 @@ def test_fusion_killed_resumes_its_track(make_runner):
     assert not missing, (missing, log_of(r))
     degraded = [j for j in range(back, epochs) if r.estimates[j].status != "ok"]
     assert len(degraded) <= 3, ({j: r.estimates[j].detail for j in degraded}, log_of(r))
+    clean = simulate_run(resolve_study(r.sc, [r.estimator]), r.estimator, r.sc.seed)
+    base = {TARGET_ID: clean.truth_target - clean.est_target, **{
+        m: clean.truth_mobiles[m] - clean.est_mobile(m) for m in clean.truth_mobiles}}
     for emitter in (TARGET_ID, "mobile/0"):
         err = errors(r, emitter)
-        before = [v for j, v in err.items() if j < k]
-        sigma = math.sqrt(statistics.fmean(v * v for v in before))
+        ref = np.linalg.norm(base[emitter], axis=1)
+        sigma = math.sqrt(statistics.fmean(ref * ref))
         after = {j: v for j, v in err.items() if j > k}
         assert after, "no ok estimate after the restart"
-        worst = max(after.values())
-        assert worst <= 3 * sigma, (emitter, sigma, {j: round(v, 2) for j, v in after.items()
-                                                    if v > 3 * sigma})
+        rmse = math.sqrt(statistics.fmean(v * v for v in after.values()))
+        rmse_clean = math.sqrt(statistics.fmean(ref[j] ** 2 for j in after))
+        assert rmse <= 1.2 * rmse_clean, (emitter, rmse, rmse_clean)
+        worse = {j: (round(v, 2), round(ref[j], 2)) for j, v in after.items()
+                 if v > ref[j] + 3 * sigma}
+        assert not worse, (emitter, sigma, worse)
     # it resumed the exported state (not a cold start, not the last estimate), the missed
     # epochs came from the store, and the gate it opened passed
     assert "resuming from the track state of epoch" in log_of(r)
