@@ -130,6 +130,21 @@ def test_no_prior_starts_from_the_sdp_fix():
     assert outs[0].timings["sdp"] > 0 and outs[0].timings["filter"] > 0
 
 
+def test_a_wrong_sdp_start_loses_to_the_tdoa_fix_that_explains_the_rows():
+    # generated corridor, tuning scene 4, run 0 (anchors in two lines 3.4 m apart): the
+    # SDP's prior-free fix at epoch 0 is 6.8 m off and its MAP stays there (6.5 m, a
+    # reported std of 0.05-0.08 m; NEES 14670); the target's own TDOA fix explains the
+    # rows better and is 0.02 m off
+    from toatrack.scenes import generate
+
+    sc = resolve_study(generate("corridor", 4).with_overrides(["epochs=1"]), ["map"])
+    rows = []
+    tr = simulate_run(sc, "map", sc.seed, observe=lambda d, e: rows.append(e))
+    assert rows[0].sdp_position is not None
+    assert math.dist(rows[0].sdp_position, tr.truth_target[0]) > 5.0  # the trap is there
+    assert math.dist(rows[0].position, tr.truth_target[0]) < 0.3
+
+
 def test_a_prior_10_m_off_is_recovered_through_the_sdp():
     sc = example1(20)
     est = for_scenario(sc, "map")
@@ -157,13 +172,14 @@ def test_3d_nlos_room_does_not_diverge():
     """uwb-room-nlos seed 8: the first (box-free) SDP fix lands in a mirror basin about
     5 m off (the anchors sit at two heights only); before the posterior-gate count fed the
     lost-track test and the TDOA fix was a second restart candidate, the track stayed
-    there with 3 rows rejected every epoch (per-run RMSE 16.5 m; Kalman 0.59 m)."""
+    there with 3 rows rejected every epoch (per-run RMSE 16.5 m; Kalman 0.59 m). Since the
+    start also weighs the TDOA fix (as a restart does), it starts at 0.2 m (RMSE 0.38 m
+    over the run; before: 5 m off for the first epochs, re-started within 5)."""
     sc = resolve_study(load_scenario("uwb-room-nlos", ["epochs=60"]), ["map"])
     tr = simulate_run(sc, "map", seed=8)
     err = np.sqrt(tr.target_sq_err)
-    # measured after the change: 0.34 m over the full run; the first epochs start far off
     assert float(np.sqrt(np.mean(err[5:] ** 2))) < 0.8, err
-    assert any("re-started" in e.detail for e in tr.estimates[:5])
+    assert err[0] < 1.0 or any("re-started" in e.detail for e in tr.estimates[:5]), err[:5]
 
 
 # --------------------------------------------------------------------------- robustness

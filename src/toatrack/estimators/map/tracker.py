@@ -233,13 +233,7 @@ class MapTracker(Estimator):
         notes = prep.notes(st.min_anchors)
         rejected = dict(prep.rejected)
         target_usable = prep.usable[st.target]
-        started = False
-        if not self.state.has_target and target_usable:
-            init = sdp_target if sdp_target is not None else self._tdoa_init(prep)
-            if init is not None:
-                self.state.start_target(init, S.initial_position_std, None,
-                                        S.initial_velocity_std)
-                started = True
+        started = not self.state.has_target and target_usable and self._start(prep, sdp_target)
         rows_all = self.rows.build(prep, self.state.has_target and target_usable)
         restarted = False
         fit = self._robust_fit(rows_all, self.state) if len(rows_all) else None
@@ -315,6 +309,29 @@ class MapTracker(Estimator):
 
     def _commands(self, controls: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {mid: self._command(mid, controls) for mid in self.mids}
+
+    def _start(self, prep: PreparedEpoch, sdp_target: np.ndarray | None) -> bool:
+        """Start the target's track from the SDP's prior-free fix, or from the target's
+        own TDOA fix where the SDP has none or where the TDOA fix's MAP explains the rows
+        better by the restart's margin: the SDP's can be a wrong local solution (a
+        corridor's anchors in two lines: 6.8 m off on a tuning scene). False: no fix."""
+        S = self.settings
+        starts = [np.asarray(y, float) for y in (sdp_target, self._tdoa_init(prep))
+                  if y is not None and np.all(np.isfinite(y))]
+        trials = []
+        for y0 in starts:
+            trial = self.state.copy()
+            trial.start_target(y0, S.initial_position_std, None, S.initial_velocity_std)
+            trials.append(trial)
+        if not trials:
+            return False
+        if len(trials) > 1 and sdp_target is not None:
+            rows = self.rows.build(prep, True)
+            cost = [self._robust_fit(rows, t).cost for t in trials]
+            if not self.restart.better(cost[1], cost[0]):
+                trials.pop()
+        self.state = trials[-1]
+        return True
 
     def _tdoa_init(self, prep: PreparedEpoch) -> np.ndarray | None:
         rows = prep.rows[self.setup.target]
