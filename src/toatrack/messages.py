@@ -280,7 +280,7 @@ def _shaped_fields(cls: type) -> tuple[tuple[str, bool, bool], ...]:
     without being listed anywhere."""
     ins = msgspec.inspect
 
-    def bare(t):  # without the Meta annotations and the null/absent alternatives
+    def bare(t: Any) -> Any:  # without the Meta annotations and the null/absent alternatives
         while True:
             if isinstance(t, ins.Metadata):
                 t = t.type
@@ -289,7 +289,7 @@ def _shaped_fields(cls: type) -> tuple[tuple[str, bool, bool], ...]:
             else:
                 return t
 
-    def depth(t) -> int:  # 1: Vector, 2: Covariance, 0: anything else
+    def depth(t: Any) -> int:  # 1: Vector, 2: Covariance, 0: anything else
         t = bare(t)
         if isinstance(t, ins.ListType) and (t.min_length, t.max_length) == (2, 3):
             if isinstance(bare(t.item_type), ins.FloatType):
@@ -380,11 +380,11 @@ class Toa(_Message):
                                                   f"epoch {self.epoch} or later moved it there")
 
 
-def _floats(x) -> list[float]:
+def _floats(x: Any) -> list[float]:
     return [float(v) for v in np.asarray(x, dtype=float).ravel()]
 
 
-def _matrix(x) -> list[list[float]]:
+def _matrix(x: Any) -> list[list[float]]:
     return [[float(v) for v in row] for row in np.asarray(x, dtype=float)]
 
 
@@ -451,7 +451,7 @@ class EstimateMsg(_Message):
                    rejected={str(k): int(n) for k, n in est.rejected.items()} or UNSET)
 
     def to_estimate(self) -> model.Estimate:
-        def arrays(d) -> dict[str, np.ndarray]:
+        def arrays(d: Any) -> dict[str, np.ndarray]:
             return {k: np.array(v) for k, v in d.items()} if _present(d) else {}
 
         return model.Estimate(
@@ -541,7 +541,7 @@ _SHAPED: dict[type, tuple[tuple[str, bool, bool], ...]] = {
     cls: _shaped_fields(cls) for cls in MESSAGE_TYPES.values()}
 
 
-def _default(o):
+def _default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):

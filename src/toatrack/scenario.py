@@ -48,7 +48,7 @@ class ScenarioError(ValueError):
         super().__init__(f"{where}{field_path}: {why}")
 
 
-def _doc(text: str, **constraints) -> msgspec.Meta:
+def _doc(text: str, **constraints: Any) -> msgspec.Meta:
     return msgspec.Meta(description=text, **constraints)
 
 
@@ -433,7 +433,7 @@ class Scenario:
     def __repr__(self) -> str:
         return f"Scenario({self.name!r}, source={self.source!r})"
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, ...]:
         # the [estimator] section's Struct is built at run time from the registry (and a
         # worker process builds its own): pickle the document, validate it again there
         return (parse_scenario, (self.raw, self.source))
@@ -755,10 +755,10 @@ def _estimator_section(f: ScenarioFile, source: str) -> Any:
 
 def scenario_schema() -> dict:
     """JSON Schema of a scenario file (the [estimator] table from the registry)."""
-    def hook(tp):
+    def hook(tp: type) -> dict[str, Any]:
         if tp is np.ndarray:
             return {"type": "array", "items": {"type": "number"}}
-        return None
+        raise NotImplementedError(tp)  # msgspec: an unsupported type
 
     (schema,), components = msgspec.json.schema_components(
         [ScenarioFile], schema_hook=hook, ref_template="#/$defs/{name}")

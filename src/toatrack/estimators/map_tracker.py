@@ -56,6 +56,8 @@ the names importable and holds the registry entry.
 
 from __future__ import annotations
 
+from typing import Any
+
 from .map import MapSettings, MapTracker
 from .registry import EstimatorInfo
 from .sdp import SdpSettings
@@ -66,7 +68,7 @@ __all__ = ["ESTIMATORS", "MapSettings", "MapTracker"]
 # ------------------------------------------------------------------ registry
 
 
-def _resolve(scenario) -> dict:
+def _resolve(scenario: Any) -> dict:
     """Scenario hook: the Kalman baseline's tuned process noise if "kalman", and the
     scenario's [estimator.sdp] copied into [estimator.map.sdp] unless that is given."""
     from .kalman import resolve_process_noise
@@ -90,7 +92,7 @@ class _TomlLiteral:
     """A value whose repr is its TOML literal (the registry writes hook values as
     `key=repr(value)` overrides; Python's True is not TOML)."""
 
-    def __init__(self, v):
+    def __init__(self, v: object) -> None:
         self.v = v
 
     def __repr__(self) -> str:

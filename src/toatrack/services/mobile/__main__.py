@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 import threading
 import time
@@ -15,7 +16,7 @@ from . import MobileNode
 WAIT_S = 0.5  # the main thread only waits for the stop
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     p = base_parser("mobile", __doc__)
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: scenario's)")
     return p
@@ -41,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
             transport.receive(svc, messages.COMMAND, sc.dimension,
                               lambda m, _s: node.on_command(m)))
 
-        def on_truth(m: messages.Emission, _s) -> None:
+        def on_truth(m: messages.Emission, _s: object) -> None:
             """Move, emit, measure, in the Zenoh callback (no hand-off to another thread):
             the anchors' samples of this sensor's emission are on fusion's critical path, so
             it goes out first, phi after. Raises InvalidMessage for an epoch far ahead."""
@@ -91,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def resume(svc: transport.Service, node, dim: int, restart_at: int) -> None:
+def resume(svc: transport.Service, node: MobileNode, dim: int, restart_at: int) -> None:
     """Started mid-run: continue from this sensor's last emission, which the run's store
     keeps (services/state.py); without it, from the start position, standing."""
     last = fetch(svc, svc.keys.truth(node.id), messages.EMISSION, dim)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import queue
 import sys
 
@@ -14,7 +15,7 @@ from . import NavigatorCore
 LOG_AFTER = 3  # epochs coasted in a row before the log says so
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     p = base_parser("navigator", __doc__)
     p.add_argument("--law", choices=NAV_LAWS, default=None,
                    help="navigation law, overriding the scenario's navigation.law "
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
                                   messages.ENCODINGS[messages.COMMAND], transport.RELIABLE_CC)
                 for k in sc.mobile_ids}
         state = {"last_epoch": -1, "commands": 0, "coasted": 0}
-        def on_estimate(m: messages.EstimateMsg, _s) -> None:
+        def on_estimate(m: messages.EstimateMsg, _s: object) -> None:
             core.check_epoch(m.epoch)  # raises: counted by transport.receive
             inbox.put(m)
 
