@@ -73,3 +73,43 @@ def test_replay_equals_offline_track(tmp_path):
     assert core.take(decode(encode(sent[-1][2] if sent[-1][1] == "tdoa" else sent[-2][2]))) \
         == []
     assert core.counts == {"out-of-order": 1}
+
+
+def test_fusion_and_recorder_nodes_carry_the_track_and_drop_bad_input(tmp_path):
+    # the two processes of `toatrack replay` without Zenoh: fusion's node turns pairs into
+    # PairEstimate messages, the recorder's keeps them; the track equals the core's
+    from toatrack.pair_messages import PairEstimate, decode_estimate
+    from toatrack.services.fusion.pairs import PairFusionNode
+    from toatrack.services.recorder.pairs import PairRunLog
+
+    data, an, _ = synthetic_flight(seed=5, duration=6.0, rate=150.0, noise=0.05)
+    p = tmp_path / "f.log"
+    p.write_bytes(data)
+    f = from_eventlog(p, an)
+    fusion, log, ref = PairFusionNode("r1", "map", {}), PairRunLog("r1"), PairFusionCore()
+    pairs = [m for _, k, m in replay_messages(f, "r1", 1.0) if k == "tdoa"]
+    wire = []
+    for i, m in enumerate(pairs):
+        ref.take(m)
+        wire += fusion.on_pair(m.sent + 0.001, encode(m))
+        if i == 10:
+            assert fusion.on_pair(0.0, b"\xc1") == []  # not msgpack: counted, dropped
+    ref.flush()
+    wire += fusion.finish()
+    assert [e.seq for e in wire] == list(range(len(ref.rows))) and len(wire) > 50
+    for e in wire:
+        log.on_estimate(e.sent + 0.002, encode(e))
+    log.on_estimate(0.0, encode(wire[3]))  # a duplicate is not a second row
+    bad = PairEstimate(run="r1", seq=999, t=1.0, position=[0.0, 0.0, 1.0], velocity=[0.0, 0.0],
+                       covariance=[[1.0, 0, 0]] * 3, pair_sent=1.0, sent=2.0)
+    log.on_estimate(0.0, encode(bad))  # wrong dimension: counted, dropped
+    with pytest.raises(messages.InvalidMessage):
+        decode_estimate(encode(bad), "r1")
+    t, pos, _, cov = log.rows()
+    np.testing.assert_allclose(pos, [r.position for r in ref.rows], atol=1e-12)
+    np.testing.assert_allclose(cov, [r.covariance for r in ref.rows], atol=1e-12)
+    rep = fusion.report()
+    assert rep["pairs"] == len(pairs) and rep["estimates"] == len(wire)
+    assert rep["dropped"]["tdoa"]["reasons"] == {"not-msgpack": 1}
+    assert log.drops.snapshot()["pair-estimate"]["reasons"] == {"wrong-dimension": 1}
+    assert rep["pair_p50_ms"] == pytest.approx(1.0, abs=1e-6)

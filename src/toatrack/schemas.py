@@ -18,7 +18,7 @@ from pathlib import Path
 
 import msgspec
 
-from . import messages
+from . import messages, pair_messages
 
 DRAFT = "https://json-schema.org/draft/2020-12/schema"
 DEFAULT_DIR = Path("docs/schemas")
@@ -50,6 +50,8 @@ def schemas() -> dict[str, dict]:
 
     out = {f"{kind}.schema.json": _message_schema(kind, cls)
            for kind, cls in messages.MESSAGE_TYPES.items()}
+    for cls in (pair_messages.TdoaPair, pair_messages.PairEstimate):  # a replayed flight
+        out[f"{cls.kind}.schema.json"] = pair_messages.schema(cls)
     out["scenario.schema.json"] = {**scenario_schema(), "$id": "scenario.schema.json"}
     return out
 

@@ -1,5 +1,6 @@
 """`toatrack replay LOG --anchors NPZ`: publish a recorded flight on Zenoh at real time (or
-a multiple), with the sink process tracking it and writing the run (see __init__)."""
+a multiple), with a fusion process tracking it and a recorder writing the run (see
+__init__)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,10 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from ...flights import FlightError, load_flight
-from . import end_key, publish, truth_key
+from . import end_key, loopback_session, publish, truth_key
 
 
 def free_port() -> int:
@@ -57,25 +59,26 @@ def main(argv: list[str] | None = None) -> int:
     run = args.run or re.sub(r"[^A-Za-z0-9-]+", "-", f"{flight.name}-replay")[:64]
     port = args.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
-    ready = f"toatrack/{run}/replay/ready"
-    got_ready = []
-    sub = session.declare_subscriber(ready, lambda s: got_ready.append(1))
-    sink = subprocess.Popen([sys.executable, "-m", "toatrack.services.replay.sink",
-                             "--connect", endpoint, "--run", run, "--out", str(args.out),
-                             "--tracker", args.tracker, "--settings-json", json.dumps(settings),
-                             "--source", str(args.log), "--anchors", str(args.anchors),
-                             "--start", str(start), "--speed", str(args.speed)])
+    session = loopback_session(endpoint, listen=True)
+    ready: set[str] = set()
+    sub = session.declare_subscriber(f"toatrack/{run}/replay/ready/*",
+                                     lambda s: ready.add(str(s.key_expr).rsplit("/", 1)[-1]))
+    common = ["--connect", endpoint, "--run", run, "--tracker", args.tracker]
+    procs = {
+        "fusion": subprocess.Popen([sys.executable, "-m", "toatrack.services.fusion.pairs",
+                                    *common, "--settings-json", json.dumps(settings)]),
+        "recorder": subprocess.Popen([sys.executable, "-m", "toatrack.services.recorder.pairs",
+                                      *common, "--out", str(args.out), "--source",
+                                      str(args.log), "--anchors", str(args.anchors),
+                                      "--start", str(start), "--speed", str(args.speed)])}
     try:
         deadline = time.time() + 60.0
-        while not got_ready and time.time() < deadline and sink.poll() is None:
+        while (len(ready) < len(procs) and time.time() < deadline
+               and all(p.poll() is None for p in procs.values())):
             time.sleep(0.05)
-        if not got_ready:
-            print("toatrack replay: the sink did not come up", file=sys.stderr)
+        if len(ready) < len(procs):
+            print(f"toatrack replay: {', '.join(sorted(set(procs) - ready))} did not come up",
+                  file=sys.stderr)
             return 1
         pub_pair = session.declare_publisher(pair_messages.key(run),
                                              encoding=pair_messages.ENCODING,
@@ -83,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         pub_truth = session.declare_publisher(truth_key(run),
                                               encoding=messages.ENCODINGS[messages.EMISSION])
 
-        def put(kind, msg, _sent):
+        def put(kind: str, msg: Any, _sent: float) -> None:
             if kind == "tdoa":
                 pub_pair.put(pair_messages.encode(msg))
             else:
@@ -95,11 +98,13 @@ def main(argv: list[str] | None = None) -> int:
               f"({n / max(time.time() - t0, 1e-9):.0f} /s) at {args.speed:g}x", flush=True)
         time.sleep(0.2)
         session.put(end_key(run), b"end")
-        return sink.wait(timeout=120)
+        rc = procs["recorder"].wait(timeout=120)
+        return rc or procs["fusion"].wait(timeout=30)
     finally:
-        if sink.poll() is None:
-            sink.terminate()
-            sink.wait(timeout=10)
+        for p in procs.values():  # by their PIDs, also on an error above
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=10)
         sub.undeclare()
         session.close()
 
