@@ -77,12 +77,11 @@ Formulation (all choices explicit):
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Iterable, Mapping
-from typing import Annotated, Literal, overload
+from dataclasses import dataclass, field
+from typing import overload
 
-import msgspec
 import numpy as np
 
 from ..model import (
@@ -90,83 +89,63 @@ from ..model import (
     Estimate,
 )
 from .base import Estimator, TrackerSetup, TrackState, array, epoch_status, vec
-from .epoch import EpochPreparer
+from .epoch import EpochPreparer, PreparedEpoch
 from .registry import EstimatorInfo
-from .sdp_problem import Block, Problem
+from .sdp_problem import Block, Problem, Solution
+from .sdp_settings import SdpSettings, sdp_settings
+
+__all__ = ["VARIANTS", "ESTIMATORS", "SdpSettings", "SdpTracker", "make_backend", "sdp_settings"]
 
 VARIANTS = ("mma", "mma-joint", "wmma", "wmma-separate")
 
-_M = msgspec.Meta
-_guard = threading.local()
+
+@dataclass(frozen=True)
+class _Frame:
+    """The epoch's scaled coordinates: centred on the centroid of its anchor rows and
+    divided by their RMS radius (module docstring)."""
+
+    origin: np.ndarray
+    scale: float
+
+    @classmethod
+    def of(cls, prep: PreparedEpoch, dimension: int) -> _Frame:
+        present = [prep.rows[e].positions for e in prep.rows if len(prep.rows[e])]
+        if not present:
+            return cls(np.zeros(dimension), 1.0)
+        P = np.concatenate(present) if len(present) > 1 else present[0]
+        o = P.sum(axis=0) / len(P)
+        d = P - o
+        s_len = math.sqrt(float(np.vdot(d, d)) / len(P))
+        if not s_len > 1e-9:
+            s_len = 1.0
+        return cls(o, s_len)
 
 
-class SdpSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """Every setting of the SDP trackers (the `[estimator.sdp]` table of a scenario).
-
-    Checked on decode (`msgspec.convert(mapping, SdpSettings)`) and on construction."""
-
-    box_halfwidth: Annotated[float, _M(ge=0.0, description=(
-        "target prediction box (17) half-width per axis (m); 0 disables the box"))] = 2.0
-    mobile_box_halfwidth: Annotated[float, _M(ge=0.0, description=(
-        "mobile prediction box (21) half-width per axis (m); 0 disables the box"))] = 1.0
-    iterations: Annotated[int, _M(ge=1, le=20, description=(
-        "weighted variants: solves per epoch (unit weights, then (28) at the previous "
-        "iterate); the paper uses two"))] = 2
-    weight_floor: Annotated[float, _M(gt=0.0, description=(
-        "distances below this (m) are clamped in the weights (28)"))] = 0.5
-    velocity_smoothing: Annotated[float, _M(gt=0.0, le=1.0, description=(
-        "target velocity for the prediction: v_j = a (finite difference) + (1 - a) v_{j-1}; "
-        "1 = raw finite difference"))] = 0.5
-    joint_relaxation: Annotated[Literal["paper", "psd"], _M(description=(
-        "joint variants: 'paper' bounds q = y^T z by (23); 'psd' is one joint PSD block "
-        "(tighter, translation invariant)"))] = "paper"
-    linear_box: Annotated[bool, _M(description=(
-        "add the per-axis linear box a <= y <= b to the RLT rows (19)"))] = True
-    trust_radius: Annotated[float, _M(ge=1.0, description=(
-        "y_s, t_s <= (rho network radii)^2: keeps the optimal face compact"))] = 10.0
-    tiebreak: Annotated[float, _M(ge=0.0, description=(
-        "joint variants: weight of the per-block residual bounds in the objective; "
-        "0 = one eps for all rows, as (24) prints it"))] = 0.0
-    backend: Annotated[Literal["clarabel", "cvxpy"], _M(description=(
-        "'clarabel': the problems written directly for clarabel.DefaultSolver; 'cvxpy': "
-        "the same problems through cvxpy (cross-check, imported only when chosen)"))] = "clarabel"
-    generation_rows: Annotated[int, _M(ge=0, description=(
-        "clarabel backend: an emitter heard by more anchors than this is solved by exact "
-        "constraint generation (same optimum as the full problem; faster from ~65 anchors "
-        "on, measured); 0 = always the full problem"))] = 64
-    mobile_fix_gain: Annotated[float, _M(ge=0.0, le=1.0, description=(
-        "weight of each SDP fix in a mobile sensor's track, which is dead-reckoned from "
-        "its (speed-capped) commands: z = z_pred + g (z_sdp - z_pred); the next box (21) is "
-        "centred on z + dT u. 1 = re-centre on the last SDP fix (random-walks), 0 = pure "
-        "dead reckoning (a real vehicle's drift is never corrected)"))] = 0.1
-
-    def __post_init__(self):
-        # msgspec checks Meta constraints only on decode: re-decode once (guarded, since
-        # decoding calls __post_init__ again) so direct construction is checked too.
-        if getattr(_guard, "active", False):
-            return
-        _guard.active = True
-        try:
-            msgspec.convert(msgspec.structs.asdict(self), type(self))
-        finally:
-            _guard.active = False
+def _target_reference(prep: PreparedEpoch, target: str) -> float | None:
+    """The target's reference time: its smallest TOA, or a smaller phi (they share t_0)."""
+    ref_t = float(prep.rows[target].toa.min()) if len(prep.rows[target]) else None
+    if prep.phi:
+        ph = min(prep.phi.values())
+        ref_t = ph if ref_t is None else min(ref_t, ph)
+    return ref_t
 
 
-def sdp_settings(obj=None, **overrides) -> SdpSettings:
-    """An SdpSettings from an SdpSettings, a mapping, or any object carrying some of its
-    field names as attributes (the scenario's EstimatorSpec), plus keyword overrides.
-    Unknown attributes are ignored; bad values raise msgspec.ValidationError."""
-    if isinstance(obj, SdpSettings):
-        return msgspec.structs.replace(obj, **overrides) if overrides else obj
-    fields = SdpSettings.__struct_fields__
-    if obj is None:
-        raw = {}
-    elif isinstance(obj, Mapping):
-        raw = dict(obj)
-    else:
-        raw = {f: getattr(obj, f) for f in fields if hasattr(obj, f)}
-    raw.update(overrides)
-    return msgspec.convert(raw, SdpSettings)
+@dataclass
+class _Tally:
+    """What an epoch's solves found and cost."""
+
+    est: dict[str, np.ndarray] = field(default_factory=dict)  # scaled estimates
+    failed: dict[str, str] = field(default_factory=dict)  # emitter -> why
+    solver_s: float = 0.0
+    n_solves: int = 0
+    n_calls: int = 0
+    n_phi_used: int = 0
+    fallback: bool = False  # the joint solve failed: emitters re-solved separately
+
+    def count(self, sol: Solution) -> None:
+        self.solver_s += sol.solver_s
+        self.n_calls += sol.n_solver_calls
+        self.n_solves += 1
 
 
 class SdpTracker(Estimator):
@@ -247,42 +226,61 @@ class SdpTracker(Estimator):
              expected: Iterable[str] | None = None) -> Estimate:
         t_start = time.perf_counter()
         st = self.setup
-        S = self.settings
-        m = st.dimension
-        c = st.signal_speed
-        tgt = st.target
-        mids = st.mobile_ids
         prep = self._prep.prepare(data, expected)
-        rows, usable = prep.rows, prep.usable
         notes = prep.notes(st.min_anchors)
         dT = prep.dt if prep.dt is not None else st.epoch_interval
+        y_pred, z_pred = self._predict(prep, dT, controls)
+        frame = _Frame.of(prep, st.dimension)
+        ref_t = _target_reference(prep, st.target)
+        blocks = self._blocks(prep, frame, ref_t, y_pred, z_pred)
+        tally = _Tally()
+        if self.joint and st.target in blocks:
+            assert ref_t is not None  # the target's block was built relative to it
+            self._solve_joint(blocks, prep, frame, ref_t, tally, notes)
+        if not self.joint or tally.fallback:
+            self._solve_separate(blocks, frame, tally)
+        for e, why in tally.failed.items():
+            notes.append(f"{e}: {why}, predicted")
+        mob_out, mob_fix, mobile_predicted = self._update_mobiles(tally.est, frame, z_pred)
+        y, target_predicted = self._update_target(tally.est, frame, y_pred, dT, notes)
 
-        # predictions (17)/(21)
+        missing = prep.missing
+        status = epoch_status(target_predicted,
+                              bool(missing or mobile_predicted or tally.failed or prep.rejected
+                                   or tally.fallback))
+        n_toa = sum(len(prep.rows[e]) for e in tally.est) + tally.n_phi_used
+        elapsed = time.perf_counter() - t_start
+        return Estimate(epoch=data.epoch, position=y, velocity=self._v.copy(), mobiles=mob_out,
+                        estimator=self.name, status=status, iterations=tally.n_solves,
+                        n_toa=n_toa, missing=list(missing), solve_s=elapsed,
+                        solver_s=tally.solver_s, target=st.target,
+                        detail="; ".join(notes), rejected=dict(prep.rejected),
+                        sdp_position=None if target_predicted else y.copy(),
+                        sdp_mobiles=mob_fix,
+                        timings={"sdp": elapsed, "clarabel_calls": float(tally.n_calls)})
+
+    def _predict(self, prep: PreparedEpoch, dT: float, controls: Mapping[str, np.ndarray]
+                 ) -> tuple[np.ndarray | None, dict[str, np.ndarray]]:
+        """The predictions (17)/(21): the target's from its velocity, each mobile's from
+        its command (none on the first epoch: no interval over which one was executed)."""
+        mids = self.setup.mobile_ids
         y_pred = None if self._y is None else self._y + dT * self._v
-        if prep.dt is None:  # first epoch: no interval over which a command was executed
+        if prep.dt is None:
             z_pred = {k: self._z[k].copy() for k in mids}
         else:
             z_pred = {k: self._z[k] + dT * self._command(k, controls) for k in mids}
+        return y_pred, z_pred
 
-        # scaling: centroid / RMS radius of this epoch's anchor rows
-        present = [rows[e].positions for e in rows if len(rows[e])]
-        if present:
-            P = np.concatenate(present) if len(present) > 1 else present[0]
-            o = P.sum(axis=0) / len(P)
-            d = P - o
-            s_len = math.sqrt(float(np.vdot(d, d)) / len(P))
-            if not s_len > 1e-9:
-                s_len = 1.0
-        else:
-            o, s_len = np.zeros(m), 1.0
-
-        ref_t = float(rows[tgt].toa.min()) if len(rows[tgt]) else None
-        if prep.phi:
-            ph = min(prep.phi.values())
-            ref_t = ph if ref_t is None else min(ref_t, ph)
+    def _blocks(self, prep: PreparedEpoch, frame: _Frame, ref_t: float | None,
+                y_pred: np.ndarray | None, z_pred: dict[str, np.ndarray]) -> dict[str, Block]:
+        """Each usable emitter's rows in scaled distance units, with its box (17)/(21)."""
+        S = self.settings
+        tgt = self.setup.target
+        o, s_len = frame.origin, frame.scale
+        c = self.setup.signal_speed
         blocks: dict[str, Block] = {}
-        for e, er in rows.items():
-            if not usable[e]:
+        for e, er in prep.rows.items():
+            if not prep.usable[e]:
                 continue
             ref = ref_t if e == tgt else float(er.toa.min())
             if e == tgt:
@@ -293,70 +291,76 @@ class SdpTracker(Estimator):
                 box = None if h <= 0 else ((z_pred[e] - o) / s_len, h / s_len)
             r = (c / s_len) * (er.toa - ref)
             blocks[e] = Block(X=(er.positions - o) / s_len, r=r, w=np.ones(len(r)), box=box)
+        return blocks
 
-        iters = S.iterations if self.weighted else 1
-        floor = S.weight_floor / s_len
-        est: dict[str, np.ndarray] = {}  # scaled estimates of the solved emitters
-        failed: dict[str, str] = {}
-        solver_s, n_solves, n_calls, n_phi_used = 0.0, 0, 0, 0
-        fallback = False
-        if self.joint and tgt in blocks:
-            assert ref_t is not None  # the target's block was built relative to it
-            order = [tgt] + [k for k in mids if k in blocks]
-            phi_ok = np.array([k in prep.phi for k in order[1:]], bool)
-            phi_r = np.array([(c / s_len) * (prep.phi[k] - ref_t) if k in prep.phi else 0.0
-                              for k in order[1:]])
-            phi_w = phi_ok.astype(float)
-            blks = [blocks[e] for e in order]
-            hint: list[np.ndarray] | None = None  # the previous iterate (lifted, positions)
+    def _iterations(self) -> int:
+        return self.settings.iterations if self.weighted else 1
+
+    def _solve_joint(self, blocks: dict[str, Block], prep: PreparedEpoch, frame: _Frame,
+                     ref_t: float, tally: _Tally, notes: list[str]) -> None:
+        """The joint problem (24)/(27) over the target and the usable mobiles, iterated
+        with the weights (28); a failed solve sets `tally.fallback` (the caller then
+        solves the emitters separately)."""
+        c = self.setup.signal_speed
+        s_len = frame.scale
+        floor = self.settings.weight_floor / s_len
+        order = [self.setup.target] + [k for k in self.setup.mobile_ids if k in blocks]
+        phi_ok = np.array([k in prep.phi for k in order[1:]], bool)
+        phi_r = np.array([(c / s_len) * (prep.phi[k] - ref_t) if k in prep.phi else 0.0
+                          for k in order[1:]])
+        phi_w = phi_ok.astype(float)
+        blks = [blocks[e] for e in order]
+        hint: list[np.ndarray] | None = None  # the previous iterate (lifted, positions)
+        prev: list[np.ndarray] | None = None
+        for it in range(self._iterations()):
+            if it > 0:
+                assert prev is not None
+                phi_w = _reweight(blks, prev, floor, phi_ok)
+            sol = self.backend.solve(self._problem(blks, True, phi_r, phi_w), hint)
+            tally.count(sol)
+            if not sol.ok:
+                notes.append(f"joint solve {it + 1}: {sol.status}; "
+                             "emitters re-solved separately")
+                tally.fallback = True
+                return
+            hint, prev = sol.lifted, sol.positions
+        tally.est = dict(zip(order, sol.positions, strict=True))
+        tally.n_phi_used = int(phi_ok.sum())
+
+    def _solve_separate(self, blocks: dict[str, Block], frame: _Frame, tally: _Tally) -> None:
+        """Each emitter on its own (20)/(22), iterated with the weights (28); a failed
+        solve leaves that emitter out of `tally.est` (it is predicted)."""
+        floor = self.settings.weight_floor / frame.scale
+        for e, blk in blocks.items():
+            blk.w = np.ones(len(blk.r))
+            hint: list[np.ndarray] | None = None
             prev: list[np.ndarray] | None = None
-            for it in range(iters):
+            for it in range(self._iterations()):
                 if it > 0:
                     assert prev is not None
-                    phi_w = _reweight(blks, prev, floor, phi_ok)
-                sol = self.backend.solve(self._problem(blks, True, phi_r, phi_w), hint)
-                solver_s += sol.solver_s
-                n_calls += sol.n_solver_calls
-                n_solves += 1
+                    _reweight([blk], prev, floor)
+                sol = self.backend.solve(self._problem([blk], False), hint)
+                tally.count(sol)
                 if not sol.ok:
-                    notes.append(f"joint solve {it + 1}: {sol.status}; "
-                                 "emitters re-solved separately")
-                    fallback = True
+                    tally.failed[e] = f"solve {it + 1}: {sol.status}"
                     break
                 hint, prev = sol.lifted, sol.positions
-            if not fallback:
-                est = dict(zip(order, sol.positions, strict=True))
-                n_phi_used = int(phi_ok.sum())
-        if not self.joint or fallback:
-            for e, blk in blocks.items():
-                blk.w = np.ones(len(blk.r))
-                hint = prev = None
-                for it in range(iters):
-                    if it > 0:
-                        assert prev is not None
-                        _reweight([blk], prev, floor)
-                    sol = self.backend.solve(self._problem([blk], False), hint)
-                    solver_s += sol.solver_s
-                    n_calls += sol.n_solver_calls
-                    n_solves += 1
-                    if not sol.ok:
-                        failed[e] = f"solve {it + 1}: {sol.status}"
-                        break
-                    hint, prev = sol.lifted, sol.positions
-                else:
-                    assert prev is not None  # iters >= 1 solves, none failed
-                    est[e] = prev[0]
-        for e, why in failed.items():
-            notes.append(f"{e}: {why}, predicted")
+            else:
+                assert prev is not None  # iters >= 1 solves, none failed
+                tally.est[e] = prev[0]
 
-        # outputs (physical units) and state update
+    def _update_mobiles(self, est: dict[str, np.ndarray], frame: _Frame,
+                        z_pred: dict[str, np.ndarray]
+                        ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], bool]:
+        """Each mobile's track: its prediction corrected by its SDP fix with the gain
+        `mobile_fix_gain`, or the prediction alone. Returns (tracks, fixes, any predicted)."""
         mob_out: dict[str, np.ndarray] = {}
         mob_fix: dict[str, np.ndarray] = {}
         mobile_predicted = False
-        g = S.mobile_fix_gain
-        for k in mids:
+        g = self.settings.mobile_fix_gain
+        for k in self.setup.mobile_ids:
             if k in est:
-                fix = o + s_len * est[k]
+                fix = frame.origin + frame.scale * est[k]
                 mob_fix[k] = fix
                 self._z[k] = z_pred[k] + g * (fix - z_pred[k])
                 mob_out[k] = self._z[k].copy()
@@ -364,34 +368,28 @@ class SdpTracker(Estimator):
                 self._z[k] = z_pred[k]
                 mob_out[k] = z_pred[k].copy()
                 mobile_predicted = True
+        return mob_out, mob_fix, mobile_predicted
 
+    def _update_target(self, est: dict[str, np.ndarray], frame: _Frame,
+                       y_pred: np.ndarray | None, dT: float, notes: list[str]
+                       ) -> tuple[np.ndarray, bool]:
+        """The target's output (its fix, else its prediction, else the anchor centroid)
+        and its smoothed velocity. Returns (position, predicted)."""
+        tgt = self.setup.target
         target_predicted = tgt not in est
         if not target_predicted:
-            y = o + s_len * est[tgt]
+            y = frame.origin + frame.scale * est[tgt]
         elif y_pred is not None:
             y = y_pred.copy()
         else:
-            y = o.copy()
+            y = frame.origin.copy()
             notes.append("target: no prior yet, reporting the anchor centroid")
-        sm = S.velocity_smoothing
+        sm = self.settings.velocity_smoothing
         if self._y is not None:
             self._v = sm * (y - self._y) / dT + (1.0 - sm) * self._v
         if not (target_predicted and self._y is None):
             self._y = y.copy()
-
-        missing = prep.missing
-        status = epoch_status(target_predicted,
-                              bool(missing or mobile_predicted or failed or prep.rejected
-                                   or fallback))
-        n_toa = sum(len(rows[e]) for e in est) + n_phi_used
-        elapsed = time.perf_counter() - t_start
-        return Estimate(epoch=data.epoch, position=y, velocity=self._v.copy(), mobiles=mob_out,
-                        estimator=self.name, status=status, iterations=n_solves, n_toa=n_toa,
-                        missing=list(missing), solve_s=elapsed, solver_s=solver_s, target=tgt,
-                        detail="; ".join(notes), rejected=dict(prep.rejected),
-                        sdp_position=None if target_predicted else y.copy(),
-                        sdp_mobiles=mob_fix,
-                        timings={"sdp": elapsed, "clarabel_calls": float(n_calls)})
+        return y, target_predicted
 
     def _command(self, k: str, controls) -> np.ndarray:
         """The velocity mobile k executed over the last epoch: its command (held by the
