@@ -52,20 +52,16 @@ The process noise q of the target filter comes from `settings.process_noise` (th
 hook does it): `resolve_process_noise(scenario)` returns the
 scenario's value or one tuned by `tune_process_noise` (grid search on tuning seeds disjoint
 from the evaluation seeds, cached in-process).
+
+Step 1 lives in `tdoa_fix.py`, the filter in `cv_filter.py`, the search in
+`kalman_tuning.py`; this module is the tracker, and re-exports their names.
 """
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
-import logging
 import math
-import os
 import time
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Iterable
 from typing import Annotated, Literal
 
 import msgspec
@@ -75,12 +71,38 @@ from ..model import (
     TARGET_ID,
     EpochData,
     Estimate,
-    ToaSample,
-    anchor_id,
 )
 from .base import Estimator, TrackerSetup, TrackState, array, epoch_status, mat, vec
+from .cv_filter import ConstantVelocityKF, _absorb, cv_model
 from .epoch import EpochPreparer, PreparedEpoch
+from .kalman_tuning import (
+    DEFAULT_Q_GRID,
+    DEFAULT_TUNING_SEEDS,
+    ENV_CACHE,
+    TUNING_CACHE_VERSION,
+    TuningRow,
+    _Keyed,
+    _resolve,
+    _scenario_key,
+    _tune,
+    _tune_cached,
+    filter_fixes,
+    resolve_process_noise,
+    target_fixes,
+    tune_process_noise,
+    tuning_cache_path,
+)
 from .registry import EstimatorInfo
+from .tdoa_fix import _COND_MAX, TdoaFix, fix_from_samples, tdoa_fix
+
+# the fix, the filter and the search live in their own modules; their names stay here
+__all__ = [
+    "DEFAULT_Q_GRID", "DEFAULT_TUNING_SEEDS", "ENV_CACHE", "ESTIMATORS", "TUNING_CACHE_VERSION",
+    "ConstantVelocityKF", "KalmanSettings", "KalmanTracker", "TdoaFix", "TuningRow",
+    "_COND_MAX", "_Keyed", "_absorb", "_resolve", "_scenario_key", "_tune", "_tune_cached",
+    "cv_model", "filter_fixes", "fix_from_samples", "resolve_process_noise", "target_fixes",
+    "tdoa_fix", "tune_process_noise", "tuning_cache_path",
+]
 
 
 class KalmanSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
@@ -93,203 +115,6 @@ class KalmanSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw
     mobile_process_noise: Annotated[float, msgspec.Meta(
         gt=0, description="mobile CV process noise PSD around the commanded motion "
         "(m^2/s^3)")] = 0.01
-
-# Log-spaced grid of target process-noise PSDs (m^2/s^3) searched by tune_process_noise:
-# 13 values, 1e-4 .. 10 (ratio 10^(5/12) ~ 2.6 between neighbours).
-DEFAULT_Q_GRID: tuple[float, ...] = tuple(float(q) for q in np.logspace(-4.0, 1.0, 13))
-DEFAULT_TUNING_SEEDS: tuple[int, ...] = tuple(range(1000, 1010))
-
-_COND_MAX = 1e12  # (J^T J) condition number above which a fix counts as ill-conditioned
-
-
-# --------------------------------------------------------------------------- TDOA fix
-
-
-@dataclass
-class TdoaFix:
-    """Result of one TDOA least-squares fix."""
-
-    ok: bool
-    position: np.ndarray | None = None  # (m,)
-    covariance: np.ndarray | None = None  # (m, m), position block
-    offset: float = 0.0  # b = c (t0 - reference) in metres
-    iterations: int = 0  # Gauss-Newton iterations
-    residual_rms: float = math.nan  # metres
-    sigma2: float = math.nan  # residual variance used for the covariance (m^2)
-    detail: str = ""
-
-
-def tdoa_fix(anchors: np.ndarray, ranges: np.ndarray, *, init: np.ndarray | None = None,
-             max_iterations: int = 10, tolerance: float = 1e-10,
-             fix_variance_floor: float = 1e-8, fallback_variance: float = 1.0) -> TdoaFix:
-    """Locate an emitter of unknown emission time from pseudo-ranges.
-
-    anchors: (N, m) receiver positions; ranges: (N,) r_i = c (toa_i - ref) in metres,
-    modelled as |x_i - y| + b with unknown b. `init` (m,) is used to start Gauss-Newton if
-    the closed form is unavailable (N = m + 1). `fallback_variance` is sigma^2 when the
-    residuals carry no degrees of freedom (N = m + 1).
-    """
-    x = np.asarray(anchors, dtype=float)
-    r = np.asarray(ranges, dtype=float)
-    n, m = x.shape
-    if n < m + 1:
-        return TdoaFix(False, detail=f"{n} anchors, need >= {m + 1}")
-    if not np.all(np.isfinite(r)):
-        return TdoaFix(False, detail="non-finite TOA")
-    # Work relative to the anchor centroid (conditioning of the closed form).
-    centre = x.mean(axis=0)
-    xc = x - centre
-    scale = max(float(np.max(np.linalg.norm(xc, axis=1))), 1e-9)
-
-    if n >= m + 2:
-        a = np.hstack([2.0 * xc, -2.0 * r[:, None], np.ones((n, 1))])
-        rhs = np.sum(xc * xc, axis=1) - r * r
-        sol, _, rank, _ = np.linalg.lstsq(a, rhs, rcond=None)
-        if rank < m + 2:
-            if init is None:
-                return TdoaFix(False, detail="degenerate anchor geometry (closed form rank "
-                               f"{rank} < {m + 2})")
-            y = np.asarray(init, dtype=float) - centre
-            b = float(np.median(r - np.linalg.norm(xc - y, axis=1)))
-        else:
-            y, b = sol[:m], float(sol[m])
-    else:
-        if init is None:
-            return TdoaFix(False, detail=f"{n} anchors and no prior to start from")
-        y = np.asarray(init, dtype=float) - centre
-        b = float(np.median(r - np.linalg.norm(xc - y, axis=1)))
-
-    # Gauss-Newton on the residuals r_i - |x_i - y| - b over theta = (y, b).
-    iterations = 0
-    jac = None
-    for _ in range(max_iterations):
-        diff = y - xc
-        d = np.maximum(np.linalg.norm(diff, axis=1), 1e-12 * scale)
-        res = r - d - b
-        jac = np.hstack([diff / d[:, None], np.ones((n, 1))])
-        step, *_ = np.linalg.lstsq(jac, res, rcond=None)
-        if not np.all(np.isfinite(step)):
-            return TdoaFix(False, iterations=iterations, detail="Gauss-Newton diverged")
-        y = y + step[:m]
-        b += float(step[m])
-        iterations += 1
-        if float(np.linalg.norm(step)) <= tolerance * (scale + abs(b) + 1.0):
-            break
-    diff = y - xc
-    d = np.maximum(np.linalg.norm(diff, axis=1), 1e-12 * scale)
-    res = r - d - b
-    jac = np.hstack([diff / d[:, None], np.ones((n, 1))])
-    jtj = jac.T @ jac
-    cond = np.linalg.cond(jtj)
-    if not np.isfinite(cond) or cond > _COND_MAX:
-        return TdoaFix(False, iterations=iterations,
-                       detail=f"ill-conditioned fix (cond {cond:.3g})")
-    if not (np.all(np.isfinite(y)) and math.isfinite(b)):
-        return TdoaFix(False, iterations=iterations, detail="non-finite fix")
-    dof = n - m - 1
-    rss = float(res @ res)
-    sigma2 = max(rss / dof, fix_variance_floor) if dof > 0 else max(fallback_variance,
-                                                                     fix_variance_floor)
-    cov = sigma2 * np.linalg.inv(jtj)[:m, :m]
-    cov = 0.5 * (cov + cov.T)
-    return TdoaFix(True, position=y + centre, covariance=cov, offset=b, iterations=iterations,
-                   residual_rms=math.sqrt(rss / n), sigma2=sigma2)
-
-
-def fix_from_samples(samples: Sequence[ToaSample], signal_speed: float, *,
-                     range_scale: float = 1.0, **kwargs) -> tuple[TdoaFix, int]:
-    """TDOA fix from the anchor samples of one emitter; returns (fix, anchors used).
-
-    Only samples with a known receiver position (anchors) are used; a receiver appearing
-    twice counts once (the first sample).
-    """
-    seen: set[str] = set()
-    pos, toa = [], []
-    for s in samples:
-        if s.receiver_position is None or s.receiver in seen:
-            continue
-        seen.add(s.receiver)
-        pos.append(np.asarray(s.receiver_position, dtype=float))
-        toa.append(float(s.toa))
-    if not pos:
-        return TdoaFix(False, detail="no anchor samples"), 0
-    t = np.asarray(toa)
-    ranges = signal_speed * (t - t.min()) / range_scale
-    return tdoa_fix(np.vstack(pos), ranges, **kwargs), len(pos)
-
-
-# --------------------------------------------------------------------------- CV filter
-
-
-def cv_model(dim: int, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-    """(G, Q) of the constant-velocity model, state [pos (dim), vel (dim)]."""
-    eye = np.eye(dim)
-    g = np.block([[eye, dt * eye], [np.zeros((dim, dim)), eye]])
-    qm = q * np.block([[dt**3 / 3.0 * eye, dt**2 / 2.0 * eye], [dt**2 / 2.0 * eye, dt * eye]])
-    return g, qm
-
-
-class ConstantVelocityKF:
-    """Kalman filter on [pos, vel] with position measurements (H = [I 0])."""
-
-    def __init__(self, dim: int, q: float):
-        self.dim = dim
-        self.q = float(q)
-        self.x = np.zeros(2 * dim)  # [pos, vel]; meaningful once initialised
-        self.P = np.zeros((2 * dim, 2 * dim))
-        self.initialised = False
-
-    def initialise(self, position: np.ndarray, pos_cov: np.ndarray,
-                   velocity: np.ndarray | None = None, vel_var: float = 1.0) -> None:
-        m = self.dim
-        self.x = np.concatenate([np.asarray(position, float),
-                                 np.zeros(m) if velocity is None else np.asarray(velocity, float)])
-        self.P = np.zeros((2 * m, 2 * m))
-        self.P[:m, :m] = pos_cov
-        self.P[m:, m:] = vel_var * np.eye(m)
-        self.initialised = True
-
-    def predict(self, dt: float, control: np.ndarray | None = None) -> None:
-        """CV prediction; with `control` (commanded velocity, known input) the velocity is
-        replaced by it: pos' = pos + dt u, vel' = u."""
-        if dt <= 0.0:
-            return
-        m = self.dim
-        g, qm = cv_model(m, dt, self.q)
-        if control is None:
-            self.x = g @ self.x
-            self.P = g @ self.P @ g.T + qm
-        else:
-            u = np.asarray(control, dtype=float)
-            gu = np.zeros_like(g)
-            gu[:m, :m] = np.eye(m)
-            self.x = np.concatenate([self.x[:m] + dt * u, u])
-            self.P = gu @ self.P @ gu.T + qm
-        self.P = 0.5 * (self.P + self.P.T)
-
-    def update(self, z: np.ndarray, r: np.ndarray) -> None:
-        """Position measurement z with covariance r (Joseph form)."""
-        m = self.dim
-        h = np.hstack([np.eye(m), np.zeros((m, m))])
-        s = h @ self.P @ h.T + r
-        k = np.linalg.solve(s, h @ self.P).T
-        self.x = self.x + k @ (np.asarray(z, float) - self.x[:m])
-        ikh = np.eye(2 * m) - k @ h
-        self.P = ikh @ self.P @ ikh.T + k @ r @ k.T
-        self.P = 0.5 * (self.P + self.P.T)
-
-
-# --------------------------------------------------------------------------- tracker
-
-
-def _absorb(flt: ConstantVelocityKF, fix: TdoaFix, vel_var: float) -> None:
-    """A good fix updates the filter, or starts it (velocity variance vel_var)."""
-    if fix.position is None or fix.covariance is None:
-        return
-    if flt.initialised:
-        flt.update(fix.position, fix.covariance)
-    else:
-        flt.initialise(fix.position, fix.covariance, vel_var=vel_var)
 
 
 class KalmanTracker(Estimator):
@@ -453,202 +278,6 @@ class KalmanTracker(Estimator):
                         solve_s=time.perf_counter() - t_start, solver_s=0.0,
                         target=target_id, detail="; ".join(notes))
 
-
-# --------------------------------------------------------------------------- tuning
-
-
-@dataclass(frozen=True)
-class TuningRow:
-    q: float
-    rmse: float  # target position RMSE (m) over all epochs and tuning seeds
-
-
-def _hashable(value):
-    if isinstance(value, np.ndarray):
-        return tuple(np.asarray(value, dtype=float).ravel().tolist()) + (value.shape,)
-    if isinstance(value, list | tuple):
-        return tuple(_hashable(v) for v in value)
-    return value
-
-
-def _scenario_key(sc) -> tuple:
-    """The fields the open-loop target tuning depends on."""
-    target = (sc.target.kind,) + tuple((f, _hashable(getattr(sc.target, f)))
-                                        for f in sc.target.__struct_fields__)
-    return (sc.dimension, float(sc.signal_speed), float(sc.epoch_interval), int(sc.epochs),
-            _hashable(sc.anchors), target, sc.noise, int(sc.estimator.min_anchors))
-
-
-class _Keyed:
-    """Carries a scenario into an lru_cache'd function, hashed by its relevant fields."""
-
-    def __init__(self, sc, seeds: tuple[int, ...], grid: tuple[float, ...], progress=None):
-        self.sc = sc
-        self.key = (_scenario_key(sc), seeds, grid)
-        self.progress = progress  # not part of the key: only used on a cache miss
-
-    def __hash__(self) -> int:
-        return hash(self.key)
-
-    def __eq__(self, other) -> bool:
-        return isinstance(other, _Keyed) and self.key == other.key
-
-
-def target_fixes(sc, seed: int, range_scale: float = 1.0
-                 ) -> tuple[np.ndarray, list[TdoaFix]]:
-    """Open-loop target data of one seed: true positions (epochs, m) and the TDOA fixes.
-
-    Samples are drawn exactly as the simulator draws the target's anchor TOAs
-    (`MeasurementModel.from_scenario(sc, seed)`, emitter "target/0"). With all anchors
-    present (N >= m + 2) the fixes are identical to the tracker's; only the fallback start
-    of Gauss-Newton when the closed form is unavailable differs (previous fix here, the
-    filter's prediction in the tracker).
-    """
-    from ..measurement import MeasurementModel
-    from ..trajectories import Trajectory
-
-    model = MeasurementModel.from_scenario(sc, seed=seed)
-    traj = Trajectory(sc.target)
-    anchors = sc.anchors
-    ids = [anchor_id(i) for i in range(len(anchors))]
-    truth, fixes = [], []
-    prev = None
-    for j in range(sc.epochs):
-        t = j * sc.epoch_interval
-        pos, _ = traj.state(t)
-        t0 = model.emission_time(j, TARGET_ID, t)
-        samples = [ToaSample(ids[i], TARGET_ID, model.toa(j, ids[i], TARGET_ID, anchors[i],
-                                                          pos, t0), anchors[i])
-                   for i in range(len(anchors))]
-        fix, _ = fix_from_samples(samples, sc.signal_speed, range_scale=range_scale, init=prev)
-        if fix.ok:
-            prev = fix.position
-        truth.append(pos)
-        fixes.append(fix)
-    return np.asarray(truth), fixes
-
-
-def filter_fixes(fixes: Sequence[TdoaFix], dim: int, dt: float, q: float,
-                 initial_velocity_std: float = 10.0) -> np.ndarray:
-    """Run the target CV filter over a sequence of fixes (same math as KalmanTracker)."""
-    f = ConstantVelocityKF(dim, q)
-    out = np.full((len(fixes), dim), np.nan)
-    for j, fix in enumerate(fixes):
-        if f.initialised and j > 0:
-            f.predict(dt)
-        if fix.ok:
-            _absorb(f, fix, initial_velocity_std**2)
-        if f.initialised:
-            out[j] = f.x[:dim]
-    return out
-
-
-# bump when the search or what it depends on changes: older cache files are then ignored
-TUNING_CACHE_VERSION = 1
-ENV_CACHE = "TOATRACK_CACHE"  # "0": no cache file read or written (benchmarks, tests)
-_log = logging.getLogger("toatrack.kalman")
-
-
-def tuning_cache_path(keyed: _Keyed) -> Path | None:
-    """Where the search's result for this key is kept across processes: a file in the
-    user's cache directory ($XDG_CACHE_HOME or ~/.cache, toatrack/kalman-q/), named by a
-    digest of the key (the scenario's relevant fields, seeds, grid, cache version)."""
-    if os.environ.get(ENV_CACHE) == "0":
-        return None
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    digest = hashlib.sha256(repr((TUNING_CACHE_VERSION, keyed.key)).encode()).hexdigest()
-    return Path(base) / "toatrack" / "kalman-q" / f"{digest[:32]}.json"
-
-
-@functools.lru_cache(maxsize=64)
-def _tune_cached(keyed: _Keyed) -> tuple[float, tuple[TuningRow, ...]]:
-    """The search, cached in-process and in a file (tuning_cache_path): a fresh fusion
-    or simulate process on a scenario searched before pays a file read, not ~3 CPU s.
-    An unreadable or malformed file is ignored (searched again and rewritten); a cache
-    that cannot be written is logged once and the result used as is."""
-    path = tuning_cache_path(keyed)
-    if path is not None:
-        try:
-            d = json.loads(path.read_text())
-            rows = tuple(TuningRow(float(q), float(r)) for q, r in d["rows"])
-            return float(d["q"]), rows
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
-    q, rows = _tune(keyed.sc, keyed.key[1], keyed.key[2], keyed.progress)
-    if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps({"q": q, "rows": [[r.q, r.rmse] for r in rows]}))
-            tmp.replace(path)
-        except OSError as exc:
-            _log.warning("kalman tuning cache not written (%s): %s", path, exc)
-    return q, rows
-
-
-def _tune(sc, seeds: tuple[int, ...], grid: tuple[float, ...],
-          progress: Callable[[int, int, float, float], None] | None
-          ) -> tuple[float, tuple[TuningRow, ...]]:
-    runs = [target_fixes(sc, s) for s in seeds]
-    rows = []
-    for i, q in enumerate(grid):
-        se, count = 0.0, 0
-        for truth, fixes in runs:
-            est = filter_fixes(fixes, sc.dimension, sc.epoch_interval, q)
-            err = np.sum((est - truth) ** 2, axis=1)
-            # An epoch without any state yet (no fix so far) is not scored.
-            ok = np.isfinite(err)
-            se += float(err[ok].sum())
-            count += int(ok.sum())
-        rmse = math.sqrt(se / count) if count else math.inf
-        rows.append(TuningRow(float(q), rmse))
-        if progress is not None:
-            progress(i + 1, len(grid), float(q), rmse)
-    best = min(rows, key=lambda row: row.rmse)
-    return best.q, tuple(rows)
-
-
-def tune_process_noise(scenario, seeds: Iterable[int] = DEFAULT_TUNING_SEEDS,
-                       grid: Iterable[float] | None = None,
-                       progress: Callable[[int, int, float, float], None] | None = None
-                       ) -> tuple[float, list[TuningRow]]:
-    """Grid-search the target process noise PSD q of the Kalman baseline.
-
-    For each q in `grid` (default DEFAULT_Q_GRID: 13 log-spaced values 1e-4 .. 10 m^2/s^3)
-    the target filter runs over the scenario's true target trajectory with anchor TOAs drawn
-    by `MeasurementModel.from_scenario(scenario, seed=s)` for every tuning seed s (default
-    1000..1009, disjoint from the evaluation seeds 0..N). The criterion is the target RMSE
-    sqrt(mean over seeds and epochs of |y_hat - y|^2). The Kalman target estimate does not
-    depend on the mobile sensors, so this runs open loop over the target only; the TDOA fixes
-    do not depend on q and are computed once per seed.
-
-    Returns (q_best, table) with table a list of TuningRow(q, rmse) in grid order. Results
-    are cached in-process (keyed by the scenario's relevant fields, the seeds and the grid);
-    `progress(i, n, q, rmse)` is called after each grid value when the search actually runs
-    (not on a cache hit).
-    """
-    seeds_t = tuple(int(s) for s in seeds)
-    grid_t = DEFAULT_Q_GRID if grid is None else tuple(float(q) for q in grid)
-    if not grid_t or not seeds_t:
-        raise ValueError("tune_process_noise: empty grid or seed list")
-    q_best, rows = _tune_cached(_Keyed(scenario, seeds_t, grid_t, progress))
-    return q_best, list(rows)
-
-
-def resolve_process_noise(scenario) -> float:
-    """The target process noise PSD of the Kalman baseline for `scenario`: the scenario's
-    `estimator.kalman.process_noise` if it is a number, else the tuned value (cached)."""
-    q = scenario.estimator.kalman.process_noise
-    if q != "auto":
-        return float(q)
-    return tune_process_noise(scenario)[0]
-
-
-def _resolve(scenario) -> dict:
-    """Scenario hook: an "auto" process noise is searched once, before a study."""
-    if scenario.estimator.kalman.process_noise != "auto":
-        return {}
-    return {"process_noise": resolve_process_noise(scenario)}
 
 
 ESTIMATORS = [EstimatorInfo(

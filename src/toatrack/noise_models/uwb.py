@@ -1,295 +1,32 @@
-"""Noise models of one TOA: what is added to the true distance before dividing by c.
-
-    toa = t_emit + measured_range / c,   measured_range = distance + range_error
-
-Two models, each a frozen `msgspec.Struct` of parameters (every field documented, with a
-default) plus the draws; every draw is a pure function of (seed, epoch, receiver, emitter)
-through `keyed_rng`, so paired Monte Carlo runs and the distributed anchors see the same
-noise as the offline simulator.
-
-* `PaperNoise` ("paper"): eqs. (1)-(3) of Xu, Ding, Dasgupta (2013), exactly as this
-  project always drew them: multipath n >= 0 proportional to distance (half-normal or
-  uniform) plus sensing noise. Same keyed stream, same arithmetic, so the draws are
-  bit-identical to the releases before this module.
-* `UwbNoise` ("uwb"): a link model after the static LOS/NLOS recordings of the UTIL dataset
-  (W. Zhao, A. Goudar, X. Qiao, A. P. Schoellig, "UTIL: An Ultra-wideband
-  Time-difference-of-arrival Indoor Localization Dataset", IJRR 43(10):1443-1456, 2024;
-  DW1000 radios, Vicon truth). The dataset states no licence: the project ships fitted
-  numbers with this citation, never the data. See `UwbNoise` for where each default
-  comes from and how the dataset's TDOA statistics were mapped onto single links.
-
-Per-TOA Fisher information (for the PCRB) is `model.toa_information(distances)`: an
-(N, 2, 2) array over (d, t0), the same form as `noise_info.FisherTable` (so it can be
-passed as `pcrb.measurement_information(..., table=model.toa_information)`), or None where no bound
-exists (`model.bound_note()` says why):
-  * paper, half-normal: noise_info's exact skew-normal quadrature; paper, uniform: None (hard
-    edges that move with d and t0).
-  * uwb: the error does not depend on d, so both scores are -g'(e) and the matrix is
-    I [[1, 1], [1, 1]] with I the location information of the jitter: gaussian 1/s^2,
-    Student-t (nu+1)/((nu+3) a^2) with scale a = s sqrt((nu-2)/nu), mixture by quadrature.
-    Genie-aided (bias, NLOS state and extra range, glitch/reflection indicators known),
-    averaged over the stationary NLOS law; glitch and reflection samples by Stam's
-    inequality I(X+Y) <= 1/(1/I(X) + 1/I(Y)) (log-normal glitch: e^{2s^2-2mu}(1+1/s^2),
-    reflection 1/std^2). A valid, optimistic lower bound. None with stale repeats (errors
-    repeat exactly across epochs: no per-TOA information) and none for unknown NLOS
-    episodes (their state is correlated in time: no product form).
-"""
+"""The UWB link model after the UTIL dataset (see `UwbNoise`): its parameters and draws,
+its Fisher information for the bound, and each link's slow processes (bias, NLOS
+episodes, glitch runs), generated from keyed streams and cached per link."""
 
 from __future__ import annotations
 
 import functools
 import math
 from dataclasses import dataclass
-from typing import Annotated, ClassVar, Literal, Protocol
+from typing import Annotated, ClassVar, Literal
 
 import msgspec
 import numpy as np
 
-from .model import parse_entity
-
-# --------------------------------------------------------------------------- keyed draws
-
-_KIND_CODE = {"anchor": 1, "mobile": 2, "target": 3}
-STREAM_TOA = 1
-STREAM_EMISSION = 2
-STREAM_BIAS = 3  # uwb: the per-link bias drawn once per run
-STREAM_NLOS = 4  # uwb: a link's NLOS episode schedule, in chunks of episodes
-STREAM_GLITCH = 5  # uwb: a link's glitch runs, in blocks of epochs
-STREAM_BIAS_DRIFT = 6  # uwb: innovations of the optional bias drift, in blocks of epochs
-STREAM_STALE = 7  # uwb: whether an emission's reports are stale (stale_scope = "emission")
-
-_EPISODE_CHUNK = 64  # (LOS, NLOS) sojourn pairs drawn per keyed chunk
-_BLOCK = 1024  # epochs per keyed block (glitches, bias drift)
-
-
-def _entity_words(entity: str) -> list[int]:
-    kind, index = parse_entity(entity)
-    return [_KIND_CODE[kind], index]
-
-
-def keyed_rng(seed: int, epoch: int, stream: int, *entities: str) -> np.random.Generator:
-    """A generator that depends on nothing but its key."""
-    words = [int(seed), int(epoch), stream]
-    for e in entities:
-        words += _entity_words(e)
-    return np.random.default_rng(np.random.SeedSequence(words))
-
-
-def unit_draws(distribution: str, rng: np.random.Generator) -> tuple[float, float]:
-    """(multipath unit >= 0, sensing unit), each scaled later by its sigma.
-
-    half-normal: |N(0,1)| and N(0,1), the paper's Gaussian examples (NOTES.md).
-    uniform: U[0, sqrt 12] and U[-sqrt 3, sqrt 3], unit variance (Example 5).
-    """
-    if distribution == "half-normal":
-        g = rng.standard_normal(2)
-        return abs(float(g[0])), float(g[1])
-    if distribution == "uniform":
-        u = rng.random(2)
-        return float(u[0]) * math.sqrt(12.0), (2.0 * float(u[1]) - 1.0) * math.sqrt(3.0)
-    raise ValueError(f"unknown noise distribution {distribution!r}")
-
-
-# --------------------------------------------------------------------------- interface
-
-
-class NoiseModel(Protocol):
-    """What the measurement model, the anchors and the bound need of a noise model."""
-
-    name: ClassVar[str]
-
-    def measured_range(self, seed: int, epoch: int, receiver: str, emitter: str,
-                       distance: float) -> float: ...
-
-    def range_error(self, seed: int, epoch: int, receiver: str, emitter: str,
-                    distance: float) -> float: ...
-
-    def describe(self) -> str: ...
-
-    def toa_information(self, distances) -> np.ndarray | None: ...
-
-    def bound_note(self) -> str: ...
-
-
-class NoiseConfigError(ValueError):
-    """A noise table is wrong; `field` is its dotted path (e.g. noise.uwb.jitter_std)."""
-
-    def __init__(self, field_path: str, why: str):
-        self.field = field_path
-        self.why = why
-        super().__init__(f"{field_path}: {why}")
-
-
-def _finite(struct: msgspec.Struct) -> None:
-    for name in struct.__struct_fields__:
-        v = getattr(struct, name)
-        if isinstance(v, float) and not math.isfinite(v):
-            raise ValueError(f"{name} must be finite, got {v}")
-
-
-def _meta(description: str, **bounds) -> msgspec.Meta:
-    return msgspec.Meta(description=description, **bounds)
-
-
-# --------------------------------------------------------------------------- paper
-
-
-class PaperNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """Eqs. (1)-(3): measured range d (1 + n) + eps, n = sigma_p x unit >= 0, eps = sigma_s x
-    unit. One keyed stream (seed, epoch, STREAM_TOA, receiver, emitter) per sample, drawn
-    exactly as before this module existed (bit-identical; the reproduction report relies
-    on it). Defaults: the paper's Example 1 (16 dB / 20 dB, half-normal)."""
-
-    name: ClassVar[str] = "paper"
-
-    multipath_db: Annotated[float, _meta(
-        "1/sigma_p^2 in dB: sigma_p^2 = 10^(-db/10), multipath relative to distance",
-        ge=-40.0, le=200.0)] = 16.0
-    sensing_db: Annotated[float, _meta(
-        "1/sigma_s^2 in dB: sigma_s^2 = 10^(-db/10) m^2, receiver sensing noise",
-        ge=-40.0, le=200.0)] = 20.0
-    distribution: Annotated[Literal["half-normal", "uniform"], _meta(
-        "half-normal |N| multipath + Gaussian sensing, or uniform of the same variance")
-    ] = "half-normal"
-
-    def __post_init__(self):
-        _finite(self)
-
-    @classmethod
-    def from_spec(cls, spec) -> PaperNoise:
-        """From scenario.NoiseSpec (or anything with multipath_db, sensing_db, distribution)."""
-        return cls(multipath_db=float(spec.multipath_db), sensing_db=float(spec.sensing_db),
-                   distribution=spec.distribution)
-
-    @property
-    def sigma_p(self) -> float:
-        return float(10.0 ** (-self.multipath_db / 20.0))
-
-    @property
-    def sigma_s(self) -> float:
-        return float(10.0 ** (-self.sensing_db / 20.0))
-
-    def measured_range(self, seed, epoch, receiver, emitter, distance) -> float:
-        rng = keyed_rng(seed, epoch, STREAM_TOA, receiver, emitter)
-        m_unit, s_unit = unit_draws(self.distribution, rng)
-        n = self.sigma_p * m_unit
-        eps = self.sigma_s * s_unit
-        return distance * (1.0 + n) + eps  # the arithmetic of eq. (1), as always
-
-    def range_error(self, seed, epoch, receiver, emitter, distance) -> float:
-        return self.measured_range(seed, epoch, receiver, emitter, distance) - distance
-
-    def describe(self) -> str:
-        kind = ("|N(0, s_p^2)|" if self.distribution == "half-normal" else "U[0, s_p sqrt12]")
-        return (f"paper: multipath {kind} x d, s_p = {self.sigma_p:.3g} "
-                f"({self.multipath_db:g} dB); sensing s_s = {self.sigma_s:.3g} m "
-                f"({self.sensing_db:g} dB), {self.distribution}")
-
-    def toa_information(self, distances) -> np.ndarray | None:
-        """Exact per-TOA information over (d, t0) from noise_info's skew-normal quadrature; None
-        for uniform noise (hard edges that move with d and t0: no Fisher information)."""
-        if self.distribution == "uniform":
-            return None
-        from . import noise_info  # lazy: a service start must not pay for scipy
-        d = np.atleast_1d(np.asarray(distances, dtype=float))
-        if d.size <= 16:  # a few distances: direct quadrature beats building a table
-            return np.array([noise_info.toa_information_exact(float(x), self.sigma_p,
-                                                              self.sigma_s)
-                             for x in d.ravel()]).reshape(d.shape + (2, 2))
-        table = noise_info.fisher_table(self.sigma_p, self.sigma_s, float(np.max(d, initial=1.0)))
-        return table(d)
-
-    def bound_note(self) -> str:
-        if self.distribution == "uniform":
-            return ("no bound: uniform noise has hard edges whose position depends on d and "
-                    "t0, so the Fisher information is infinite (regularity fails)")
-        return "exact skew-normal density (half-normal multipath + Gaussian sensing)"
-
-
-# --------------------------------------------------------------------------- uwb
+from .draws import (
+    _BLOCK,
+    _EPISODE_CHUNK,
+    STREAM_BIAS,
+    STREAM_BIAS_DRIFT,
+    STREAM_GLITCH,
+    STREAM_NLOS,
+    STREAM_STALE,
+    STREAM_TOA,
+    keyed_rng,
+)
+from .interface import _finite, _meta
+from .materials import DEFAULT_MATERIALS, LinkState, Material, ScriptedEvent
 
 _LOS_JITTER = 0.050 / math.sqrt(2.0)  # TDOA jitter 0.050 m, two independent links
-
-
-class Material(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """One obstacle material of the NLOS table (per-link values, metres).
-
-    An episode of this material adds one extra range drawn uniformly from
-    [extra_min, extra_max] for the whole episode and uses a jitter std drawn uniformly from
-    [jitter_std_min, jitter_std_max] (0 means the LOS `jitter_std`); on each sample a
-    reflected path adds N(reflection_mean, reflection_std^2) with reflection_probability."""
-
-    name: Annotated[str, _meta("material name (reports and link_state)", min_length=1)]
-    weight: Annotated[float, _meta("relative frequency among NLOS episodes", ge=0.0)] = 1.0
-    extra_min: Annotated[float, _meta("smallest extra range of an episode (m)", ge=0.0)] = 0.0
-    extra_max: Annotated[float, _meta("largest extra range of an episode (m)", ge=0.0)] = 0.0
-    jitter_std_min: Annotated[float, _meta(
-        "smallest per-link jitter std in an episode (m); 0 = the LOS jitter_std", ge=0.0)] = 0.0
-    jitter_std_max: Annotated[float, _meta(
-        "largest per-link jitter std in an episode (m); 0 = the LOS jitter_std", ge=0.0)] = 0.0
-    reflection_probability: Annotated[float, _meta(
-        "per-sample probability of a reflected-path jump", ge=0.0, le=1.0)] = 0.0
-    reflection_mean: Annotated[float, _meta("mean of a reflected-path jump (m)")] = 0.0
-    reflection_std: Annotated[float, _meta("std of a reflected-path jump (m)", ge=0.0)] = 0.0
-
-    def __post_init__(self):
-        _finite(self)
-        if self.extra_max < self.extra_min:
-            raise ValueError(f"extra_max ({self.extra_max}) must be >= extra_min "
-                             f"({self.extra_min})")
-        if (self.jitter_std_min == 0.0) != (self.jitter_std_max == 0.0):
-            raise ValueError("jitter_std_min and jitter_std_max must both be 0 (LOS jitter) "
-                             "or both > 0")
-        if self.jitter_std_max < self.jitter_std_min:
-            raise ValueError(f"jitter_std_max ({self.jitter_std_max}) must be >= "
-                             f"jitter_std_min ({self.jitter_std_min})")
-
-
-# The material table of issue 11 (UTIL anTag tests), mapped to the blocked link: in those
-# tests only the anchor-1 link is blocked, so the TDOA's extra range is that link's extra
-# range (sign flipped: tdoa12 = d2 - d1). Metal's TDOA jitter 0.06-0.13 m holds the blocked
-# link and one LOS link: per link sqrt(s^2 - 0.0354^2) = 0.048-0.125 m.
-DEFAULT_MATERIALS: tuple[Material, ...] = (
-    Material("cardboard", 1.0, 0.0, 0.0),
-    Material("foam", 1.0, 0.0, 0.0),
-    Material("plastic", 1.0, 0.0, 0.08),
-    Material("wooden-cabinet", 1.0, 0.0, 0.20, 0.042, 0.065),
-    Material("wooden-shelf", 1.0, 0.04, 0.41),
-    Material("metal", 1.0, 0.19, 0.59, 0.048, 0.125, 0.007, 3.6, 0.25),
-    Material("metal-blocked", 0.0, 3.95, 3.95, 0.081, 0.081),
-)
-
-
-class ScriptedEvent(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """A known offset on one link over an epoch range (tests, what-if scenarios): adds
-    `offset` metres to every sample of (receiver, emitter) in [start_epoch, start_epoch +
-    epochs), on top of the random model (e.g. offset = -300 for a glitch, +0.4 for NLOS)."""
-
-    receiver: Annotated[str, _meta("receiver id, e.g. anchor/3")]
-    emitter: Annotated[str, _meta("emitter id, e.g. target/0")]
-    start_epoch: Annotated[int, _meta("first epoch", ge=0)] = 0
-    epochs: Annotated[int, _meta("number of epochs", ge=1)] = 1
-    offset: Annotated[float, _meta("metres added to the range")] = 0.0
-
-    def __post_init__(self):
-        _finite(self)
-        parse_entity(self.receiver)
-        parse_entity(self.emitter)
-
-
-class LinkState(msgspec.Struct, frozen=True):
-    """What the model did on one link at one epoch (diagnostics and tests)."""
-
-    stale: bool  # this sample repeats the error of epoch `source_epoch`
-    source_epoch: int
-    nlos: bool
-    material: str  # "" when LOS
-    extra: float  # NLOS extra range of the episode (m)
-    bias: float  # the link's bias at source_epoch (m)
-    glitch: float  # glitch offset (m, <= 0), 0 when none
-    reflection: float  # reflected-path jump (m), 0 when none
-    scripted: float  # sum of ScriptedEvent offsets (m)
-    error: float  # the range error (m)
 
 
 class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -709,51 +446,3 @@ _LOS = Material("los")
 @functools.lru_cache(maxsize=8192)
 def _link_schedule(model: UwbNoise, seed: int, receiver: str, emitter: str) -> _LinkSchedule:
     return _LinkSchedule(model, seed, receiver, emitter)
-
-
-# --------------------------------------------------------------------------- config
-
-MODELS = ("paper", "uwb")
-
-
-def parse_uwb_table(table: dict | None, path: str = "noise.uwb") -> UwbNoise:
-    """A `[noise.uwb]` TOML table -> UwbNoise; errors name the field (NoiseConfigError)."""
-    return _convert({} if table is None else table, UwbNoise, path)
-
-
-def parse_paper_table(table: dict, path: str = "noise") -> PaperNoise:
-    """The paper keys of `[noise]` (multipath_db, sensing_db, distribution) -> PaperNoise."""
-    keys = ("multipath_db", "sensing_db", "distribution")
-    return _convert({k: table[k] for k in keys if k in table}, PaperNoise, path)
-
-
-def _convert(table: dict, cls, path: str):
-    if not isinstance(table, dict):
-        raise NoiseConfigError(path, f"must be a table, got {table!r}")
-    try:
-        return msgspec.convert(table, cls)
-    except msgspec.ValidationError as exc:
-        why, sep, where = str(exc).rpartition(" - at `$")
-        if not sep:
-            why, where = str(exc), ""
-        field_path = path + where.rstrip("`")
-        if "unknown field `" in why:
-            name = why.split("unknown field `", 1)[1].split("`", 1)[0]
-            field_path, why = f"{field_path}.{name}", "unknown field (a typo?)"
-        raise NoiseConfigError(field_path, why) from exc
-
-
-def noise_model_for(spec) -> NoiseModel:
-    """The noise model a scenario's noise section asks for.
-
-    Accepts today's scenario.NoiseSpec (-> paper) and, once scenario.py carries them, a
-    `model` attribute ("paper" | "uwb") and a `uwb` attribute (UwbNoise, or its table)."""
-    kind = getattr(spec, "model", "paper")
-    if kind == "paper":
-        return PaperNoise.from_spec(spec)
-    if kind == "uwb":
-        params = getattr(spec, "uwb", None)
-        if isinstance(params, UwbNoise):
-            return params
-        return parse_uwb_table(params)
-    raise NoiseConfigError("noise.model", f"must be one of {', '.join(MODELS)}; got {kind!r}")
