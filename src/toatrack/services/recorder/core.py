@@ -8,7 +8,8 @@ Two steps make it: the constructor is cheap (no Rerun: the recorder goes ready w
 its inbox already takes messages), `open()` then imports Rerun, reads the earlier segments
 back after a restart and opens this one. A restarted recorder never overwrites: it
 continues the recording in its next segment (files.next_segment) and takes the earlier
-segments' data back first, so its summary covers the whole run.
+segments' data back first, so its summary covers the whole run (restart.py: what it
+needs of its predecessors).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import numpy as np
 
 from ... import messages
 from ...model import TARGET_ID
+from . import restart
 from .limits import KeyRates
 from .storage import RESERVE_BYTES, StorageError, StorageGuard, from_os_error
 from .summary import (
@@ -46,18 +48,6 @@ if TYPE_CHECKING:
 STALL_S = 2.0
 INBOX_SIZE = 50_000  # messages queued between the Zenoh callbacks and the main thread
 Item = tuple[str, Any, float]  # ("msg", Message, t) or ("alive", (key, up), t)
-
-
-def _pid_alive(pid: int) -> bool:
-    if not pid or pid == os.getpid():
-        return False
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except OSError:
-        return True
-    return True
 
 
 class RecorderCore:
@@ -138,34 +128,11 @@ class RecorderCore:
         self.rec.log_anchors(self._anchors)
 
     def _repair_earlier(self) -> list[dict]:
-        """Complete the earlier segments a killed recorder left without a footer (or cut
-        short), unless their writer may still be alive (its pid runs: then they are only
-        read, through a repaired copy)."""
-        from ...recording import repair
-
-        out: list[dict] = []
-        for st in self.previous:
-            if st.stop is not None or _pid_alive(st.pid):
-                continue
-            try:
-                out += repair([st.path], timeout_s=30.0)["segments"]
-            except Exception as exc:  # never a reason not to record
-                out.append({"path": st.path, "repaired": False, "error": str(exc)[:200]})
-        return out
+        return restart.repair_earlier(self.previous)
 
     def history_age(self, margin_s: float = 3.0) -> float | None:
-        """How far back a restarted recorder asks the publishers' caches: since its
-        predecessor last wrote (its segment's mtime) and a margin; None (all they keep) for
-        the first one (started late, by hand, say)."""
-        if self.state.index == 0:
-            return None
-        from ...recording.files import segment_path
-
-        try:
-            last = segment_path(self.first, self.state.index - 1).stat().st_mtime
-        except OSError:
-            return None
-        return max(0.0, time.time() - last) + margin_s
+        """How far back a restarted recorder asks the publishers' caches (restart.py)."""
+        return restart.history_age(self.first, self.state.index, margin_s)
 
     @property
     def looping(self) -> bool:
@@ -266,15 +233,7 @@ class RecorderCore:
             self.counters.error(kind, "record-error", exc, key)
 
     def _identity(self, msg: messages.Message) -> tuple | None:
-        if isinstance(msg, messages.Toa):
-            return (msg.receiver, msg.emitter, msg.epoch)
-        if isinstance(msg, messages.Emission):
-            return (msg.emitter, msg.epoch)
-        if isinstance(msg, messages.EstimateMsg):
-            return (msg.epoch, msg.sent)
-        if isinstance(msg, messages.CommandMsg):
-            return (msg.mobile, msg.epoch)
-        return None
+        return restart.message_identity(msg)
 
     def _seen_before(self, msg: messages.Message) -> bool:
         """An earlier segment holds this message (a restart's history sends it again)."""
