@@ -8,9 +8,15 @@ import importlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
+    from .simulator import RunTrace
 
 # the services' sub-commands (services/__init__.py has the same list; it imports Zenoh,
 # which the offline commands do not need)
@@ -75,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"toatrack {__version__}")
     sub = p.add_subparsers(metavar="COMMAND")
 
-    def common(sp):
+    def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("scenario", help="scenario file or bundled name (example1 .. example5)")
         sp.add_argument("--estimators", default=None,
                         help="comma-separated registry names (default: the default study, "
@@ -165,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------- helpers
 
 
-def _load(args):
+def _load(args: argparse.Namespace) -> Scenario:
     from .scenario import load_scenario
 
     overrides = list(args.set)
@@ -188,13 +194,14 @@ def _estimator_list(text: str | None) -> list[str]:
     return names
 
 
-def _progress(total: int, desc: str):
+def _progress(total: int, desc: str) -> Any:  # a tqdm bar (untyped)
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="run", file=sys.stderr, dynamic_ncols=True)
 
 
-def _pcrb(sc, traces=None):
+def _pcrb(sc: Scenario, traces: list[RunTrace] | None = None
+          ) -> tuple[np.ndarray | None, float | None]:
     """(per-epoch bound, scalar) or (None, None) where the bound does not exist."""
     from .pcrb import rmse_summary
     from .simulator import pcrb_curve
@@ -205,7 +212,8 @@ def _pcrb(sc, traces=None):
     return curve, rmse_summary(curve)
 
 
-def _add_pcrb(sc, traces, summaries, runs, seed):
+def _add_pcrb(sc: Scenario, traces: dict[str, list[RunTrace]], summaries: dict[str, dict],
+              runs: int, seed: int) -> tuple[np.ndarray | None, float | None]:
     """Each block gets the bound for the measurements its estimator uses."""
     from .simulator import uses_phi
 
@@ -221,7 +229,7 @@ def _add_pcrb(sc, traces, summaries, runs, seed):
     return curve, pcrb_m
 
 
-def _fmt(x, digits=3):
+def _fmt(x: object, digits: int = 3) -> str:
     if x is None:
         return "-"
     if isinstance(x, float):
@@ -254,7 +262,7 @@ def print_table(summaries: dict, pcrb_m: float | None, runs: int, seed: int) -> 
           + f"   runs: {runs}, seeds {seed}..{seed + runs - 1}")
 
 
-def json_safe(obj):
+def json_safe(obj: Any) -> Any:
     """NaN and infinities become null: the JSON we write is valid JSON."""
     if isinstance(obj, float):
         return obj if np.isfinite(obj) else None
@@ -265,7 +273,8 @@ def json_safe(obj):
     return obj
 
 
-def _write_outputs(args, data: dict, draw) -> None:
+def _write_outputs(args: argparse.Namespace, data: dict,
+                   draw: Callable[[Path], None]) -> None:
     """--json DATA and --plot (draw(path) renders the figure), creating folders."""
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -280,19 +289,19 @@ def _write_outputs(args, data: dict, draw) -> None:
 # --------------------------------------------------------------------------- commands
 
 
-def cmd_runs(args) -> int:
+def cmd_runs(args: argparse.Namespace) -> int:
     from .catalog import cmd_runs as run
 
     return run(args)
 
 
-def cmd_show(args) -> int:
+def cmd_show(args: argparse.Namespace) -> int:
     from .catalog import cmd_show as run
 
     return run(args)
 
 
-def cmd_scenarios(args) -> int:
+def cmd_scenarios(args: argparse.Namespace) -> int:
     from .scenario import bundled_scenarios, load_scenario
 
     for name in bundled_scenarios():
@@ -300,7 +309,7 @@ def cmd_scenarios(args) -> int:
     return 0
 
 
-def cmd_estimators(args) -> int:
+def cmd_estimators(args: argparse.Namespace) -> int:
     """Registry listing: name, settings table, phi, default study, summary."""
     from .estimators import default_name, infos
 
@@ -314,7 +323,8 @@ def cmd_estimators(args) -> int:
     return 0
 
 
-def run_study(sc, estimators, runs, seed, workers, desc):
+def run_study(sc: Scenario, estimators: list[str], runs: int, seed: int, workers: int | None,
+              desc: str) -> tuple[Scenario, dict[str, list[RunTrace]], dict[str, dict]]:
     from .simulator import monte_carlo, resolve_study, summarize
 
     sc = resolve_study(sc, estimators)
@@ -326,7 +336,7 @@ def run_study(sc, estimators, runs, seed, workers, desc):
     return sc, traces, summaries
 
 
-def cmd_simulate(args) -> int:
+def cmd_simulate(args: argparse.Namespace) -> int:
     if (args.view or args.connect) and not args.rrd:
         print("toatrack simulate: --view and --connect stream the recording: they need "
               "--rrd OUT", file=sys.stderr)
@@ -351,7 +361,7 @@ def cmd_simulate(args) -> int:
         "kalman_process_noise": sc.estimator.kalman.process_noise,
         "estimators": summaries,
     }
-    def draw(path):
+    def draw(path: Path) -> None:
         from .plots import simulate_figure
 
         simulate_figure(path, sc, traces, summaries, curve, args.runs)
@@ -363,7 +373,7 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def record_run(sc, name: str, seed: int, path: Path, view: bool = False,
+def record_run(sc: Scenario, name: str, seed: int, path: Path, view: bool = False,
                viewer_port: int = 9876, connect: str | None = None) -> None:
     """`simulate --rrd`: run `seed` of estimator `name` again, recorded, written as a whole
     at the end (send_columns), and streamed to a viewer with view/connect."""
@@ -394,7 +404,7 @@ def record_run(sc, name: str, seed: int, path: Path, view: bool = False,
     print(f"recording: {path} ({name}, seed {seed}){where}; open with: rerun {path}")
 
 
-def cmd_summarize(args) -> int:
+def cmd_summarize(args: argparse.Namespace) -> int:
     """summary.json from the recording alone: 0 complete, 1 incomplete (the reason is
     printed), 2 no readable recording."""
     from .recording import RecordingDamaged
@@ -422,7 +432,7 @@ def cmd_summarize(args) -> int:
     return 0 if rec["complete"] else 1
 
 
-def cmd_sweep(args) -> int:
+def cmd_sweep(args: argparse.Namespace) -> int:
     from .scenario import ScenarioError
 
     base = _load(args)
@@ -460,7 +470,7 @@ def cmd_sweep(args) -> int:
         print("  ".join(f"{c:>14s}" for c in cells))
     out = {"scenario": base.name, "param": args.param, "values": values, "runs": args.runs,
            "seed": seed, "target_rmse_m": results, "pcrb_rmse_m": pcrbs, "points": blocks}
-    def draw(path):
+    def draw(path: Path) -> None:
         from .plots import sweep_figure
 
         sweep_figure(path, args.param, values, results, pcrbs,

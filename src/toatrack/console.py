@@ -122,7 +122,7 @@ class Console:
 
     def __init__(self, *, live: bool = True, verbose: bool = False,
                  stream: TextIO | None = None, out: TextIO | None = None,
-                 tty: bool | None = None):
+                 tty: bool | None = None) -> None:
         self.stream = stream or sys.stderr
         self.out = out or sys.stdout
         self.tty = self.stream.isatty() if tty is None else tty

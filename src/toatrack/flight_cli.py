@@ -16,9 +16,12 @@ import re
 import sys
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .flights import MODES, Flight, FlightError, load_flight
+
+if TYPE_CHECKING:
+    from .estimators.tdoa_pairs import Output
 
 
 def parse_sets(items: list[str]) -> dict[str, Any]:
@@ -65,7 +68,7 @@ def start_time(flight: Flight, start: str) -> float:
 
 
 def track_flight(flight: Flight, tracker: str = "map", settings: dict | None = None,
-                 start: str = "takeoff"):
+                 start: str = "takeoff") -> tuple[Output, dict | None]:
     """(Output, score or None) of one flight; the score needs the truth's takeoff/landing."""
     from .estimators.pair_trackers import make_tracker
     from .estimators.tdoa_pairs import run_flight
@@ -87,7 +90,7 @@ def track_flight(flight: Flight, tracker: str = "map", settings: dict | None = N
     return out, sc
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser("track", help="track a recorded UWB flight (TDOA event log or CSV) "
                                       "offline; recording, summary.png, summary.json")
     tr.add_argument("log", type=Path, help="the flight: an SD-card event log or a CSV")

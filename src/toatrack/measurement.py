@@ -49,7 +49,7 @@ class MeasurementModel:
     # delay, a moved anchor, an insider); `toatrack anchor --offset`, simulate_run's
     range_offsets: Mapping[str, float] = field(default_factory=dict)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.channel is None:
             object.__setattr__(self, "channel", noise_model_for(self.noise))
 

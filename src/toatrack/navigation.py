@@ -108,7 +108,7 @@ class CubicNavigator:
     law = "cubic"
 
     def __init__(self, spec: NavigationSpec, epoch_interval: float,
-                 max_speeds: dict[str, float]):
+                 max_speeds: dict[str, float]) -> None:
         self.spec = spec
         self.dt = float(epoch_interval)
         self.max_speeds = dict(max_speeds)
@@ -194,7 +194,7 @@ class VelocitySmoother:
     one (Kalman's) over a few; the meeting point, tau seconds ahead, needs it: its error
     is tau times the velocity's. On exact velocities it changes nothing measurable."""
 
-    def __init__(self, accel: float, dt: float, memory: float = 0.1):
+    def __init__(self, accel: float, dt: float, memory: float = 0.1) -> None:
         self.q = (accel * dt) ** 2
         self.memory = memory
         self.reset()
@@ -234,7 +234,7 @@ class InterceptNavigator(CubicNavigator):
     law = "intercept"
 
     def __init__(self, spec: NavigationSpec, epoch_interval: float,
-                 max_speeds: dict[str, float]):
+                 max_speeds: dict[str, float]) -> None:
         super().__init__(spec, epoch_interval, max_speeds)
         self.smoother = VelocitySmoother(spec.intercept_accel, self.dt)
 

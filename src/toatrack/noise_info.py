@@ -24,12 +24,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import integrate, special
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-def _params(d, sigma_p: float, sigma_s: float):
+def _params(d: ArrayLike, sigma_p: float, sigma_s: float
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     d = np.asarray(d, dtype=float)
     w2 = d * d * sigma_p**2 + sigma_s**2
     w = np.sqrt(w2)
@@ -39,7 +41,7 @@ def _params(d, sigma_p: float, sigma_s: float):
     return w, lam, dw, dlam
 
 
-def log_density(e, d, sigma_p: float, sigma_s: float):
+def log_density(e: ArrayLike, d: ArrayLike, sigma_p: float, sigma_s: float) -> np.ndarray:
     """log f(e; d) of the residual e = d n + eps (skew-normal, see the module docstring)."""
     w, lam, _, _ = _params(d, sigma_p, sigma_s)
     e = np.asarray(e, dtype=float)
@@ -47,12 +49,13 @@ def log_density(e, d, sigma_p: float, sigma_s: float):
             + special.log_ndtr(lam * e))
 
 
-def _mills(z):
+def _mills(z: np.ndarray) -> np.ndarray:
     """phi(z) / Phi(z), stable for very negative z."""
     return np.exp(-0.5 * z * z - _LOG_SQRT_2PI - special.log_ndtr(z))
 
 
-def residual_scores(e, d, sigma_p: float, sigma_s: float):
+def residual_scores(e: ArrayLike, d: ArrayLike, sigma_p: float, sigma_s: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """(g_e, g_d): partial derivatives of log f(e; d) w.r.t. e and w.r.t. d (at fixed e)."""
     w, lam, dw, dlam = _params(d, sigma_p, sigma_s)
     e = np.asarray(e, dtype=float)
@@ -62,7 +65,8 @@ def residual_scores(e, d, sigma_p: float, sigma_s: float):
     return g_e, g_d
 
 
-def toa_scores(e, d, sigma_p: float, sigma_s: float):
+def toa_scores(e: ArrayLike, d: ArrayLike, sigma_p: float, sigma_s: float
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Scores of log p(r | d, t0) = log f(r - t0 - d; d) w.r.t. (d, t0), at residual e."""
     g_e, g_d = residual_scores(e, d, sigma_p, sigma_s)
     return g_d - g_e, -g_e
@@ -70,10 +74,9 @@ def toa_scores(e, d, sigma_p: float, sigma_s: float):
 
 def toa_information_exact(d: float, sigma_p: float, sigma_s: float) -> np.ndarray:
     """2 x 2 Fisher information of one TOA over (d, t0), exact density, by quadrature."""
-    w, *_ = _params(d, sigma_p, sigma_s)
-    w = float(w)
+    w = float(_params(d, sigma_p, sigma_s)[0])
 
-    def integrand(e):
+    def integrand(e: float) -> np.ndarray:
         s_d, s_t = toa_scores(e, d, sigma_p, sigma_s)
         f = math.exp(float(log_density(e, d, sigma_p, sigma_s)))
         return np.array([s_d * s_d, s_d * s_t, s_t * s_t]) * f
@@ -86,7 +89,7 @@ def toa_information_exact(d: float, sigma_p: float, sigma_s: float) -> np.ndarra
     return np.array([[v[0], v[1]], [v[1], v[2]]])
 
 
-def toa_information_gaussian(d, sigma_p: float, sigma_s: float) -> np.ndarray:
+def toa_information_gaussian(d: ArrayLike, sigma_p: float, sigma_s: float) -> np.ndarray:
     """Gaussian-surrogate 2 x 2 information over (d, t0): a Gaussian with the residual's
     d-dependent mean and variance. NOT a lower bound (labelled alternative only)."""
     d = np.asarray(d, dtype=float)
@@ -116,13 +119,13 @@ class FisherTable:
     grid: np.ndarray = field(init=False, repr=False)
     values: np.ndarray = field(init=False, repr=False)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         d_lo = min(1e-3, self.d_max / 10.0)
         self.grid = np.concatenate([[0.0], np.geomspace(d_lo, self.d_max, self.points - 1)])
         self.values = np.array([toa_information_exact(float(d), self.sigma_p, self.sigma_s)
                                 for d in self.grid])
 
-    def __call__(self, d) -> np.ndarray:
+    def __call__(self, d: ArrayLike) -> np.ndarray:
         d = np.atleast_1d(np.asarray(d, dtype=float))
         out = np.empty(d.shape + (2, 2))
         for (i, j) in ((0, 0), (0, 1), (1, 1)):

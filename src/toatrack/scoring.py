@@ -92,7 +92,7 @@ class Join:
     `truth()` and `estimate()` return the pairs they complete. `history` bounds the epochs
     kept per emitter (the live recording); None keeps the whole run (summaries)."""
 
-    def __init__(self, history: int | None = None):
+    def __init__(self, history: int | None = None) -> None:
         self.history = history
         self.truths: dict[str, OrderedDict[int, np.ndarray]] = {}
         self.estimates: OrderedDict[int, Estimate] = OrderedDict()

@@ -104,7 +104,7 @@ class EpochPreparer:
     """Stateful only in the previous epoch (for dt); `reset()` forgets it."""
 
     def __init__(self, dimension: int, target: str, mobiles: Iterable[str],
-                 epoch_interval: float, min_anchors: int):
+                 epoch_interval: float, min_anchors: int) -> None:
         self.dimension = int(dimension)
         self.target = target
         self.mobiles = tuple(mobiles)

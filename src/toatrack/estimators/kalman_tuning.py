@@ -13,12 +13,18 @@ import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..model import TARGET_ID, ToaSample, anchor_id
 from .cv_filter import ConstantVelocityKF, _absorb
 from .tdoa_fix import TdoaFix, fix_from_samples
+
+if TYPE_CHECKING:
+    from ..scenario import Scenario
+
+Progress = Callable[[int, int, float, float], None]  # (i, n, q, rmse) after each grid value
 
 # Log-spaced grid of target process-noise PSDs (m^2/s^3) searched by tune_process_noise:
 # 13 values, 1e-4 .. 10 (ratio 10^(5/12) ~ 2.6 between neighbours).
@@ -32,7 +38,7 @@ class TuningRow:
     rmse: float  # target position RMSE (m) over all epochs and tuning seeds
 
 
-def _hashable(value):
+def _hashable(value: object) -> object:
     if isinstance(value, np.ndarray):
         return tuple(np.asarray(value, dtype=float).ravel().tolist()) + (value.shape,)
     if isinstance(value, list | tuple):
@@ -40,7 +46,7 @@ def _hashable(value):
     return value
 
 
-def _scenario_key(sc) -> tuple:
+def _scenario_key(sc: Scenario) -> tuple:
     """The fields the open-loop target tuning depends on."""
     target = (sc.target.kind,) + tuple((f, _hashable(getattr(sc.target, f)))
                                         for f in sc.target.__struct_fields__)
@@ -51,7 +57,8 @@ def _scenario_key(sc) -> tuple:
 class _Keyed:
     """Carries a scenario into an lru_cache'd function, hashed by its relevant fields."""
 
-    def __init__(self, sc, seeds: tuple[int, ...], grid: tuple[float, ...], progress=None):
+    def __init__(self, sc: Scenario, seeds: tuple[int, ...], grid: tuple[float, ...],
+                 progress: Progress | None = None) -> None:
         self.sc = sc
         self.key = (_scenario_key(sc), seeds, grid)
         self.progress = progress  # not part of the key: only used on a cache miss
@@ -59,11 +66,11 @@ class _Keyed:
     def __hash__(self) -> int:
         return hash(self.key)
 
-    def __eq__(self, other) -> bool:
+    def __eq__(self, other: object) -> bool:
         return isinstance(other, _Keyed) and self.key == other.key
 
 
-def target_fixes(sc, seed: int, range_scale: float = 1.0
+def target_fixes(sc: Scenario, seed: int, range_scale: float = 1.0
                  ) -> tuple[np.ndarray, list[TdoaFix]]:
     """Open-loop target data of one seed: true positions (epochs, m) and the TDOA fixes.
 
@@ -155,7 +162,7 @@ def _tune_cached(keyed: _Keyed) -> tuple[float, tuple[TuningRow, ...]]:
     return q, rows
 
 
-def _tune(sc, seeds: tuple[int, ...], grid: tuple[float, ...],
+def _tune(sc: Scenario, seeds: tuple[int, ...], grid: tuple[float, ...],
           progress: Callable[[int, int, float, float], None] | None
           ) -> tuple[float, tuple[TuningRow, ...]]:
     runs = [target_fixes(sc, s) for s in seeds]
@@ -177,7 +184,7 @@ def _tune(sc, seeds: tuple[int, ...], grid: tuple[float, ...],
     return best.q, tuple(rows)
 
 
-def tune_process_noise(scenario, seeds: Iterable[int] = DEFAULT_TUNING_SEEDS,
+def tune_process_noise(scenario: Scenario, seeds: Iterable[int] = DEFAULT_TUNING_SEEDS,
                        grid: Iterable[float] | None = None,
                        progress: Callable[[int, int, float, float], None] | None = None
                        ) -> tuple[float, list[TuningRow]]:
@@ -204,7 +211,7 @@ def tune_process_noise(scenario, seeds: Iterable[int] = DEFAULT_TUNING_SEEDS,
     return q_best, list(rows)
 
 
-def resolve_process_noise(scenario) -> float:
+def resolve_process_noise(scenario: Scenario) -> float:
     """The target process noise PSD of the Kalman baseline for `scenario`: the scenario's
     `estimator.kalman.process_noise` if it is a number, else the tuned value (cached)."""
     q = scenario.estimator.kalman.process_noise
@@ -213,7 +220,7 @@ def resolve_process_noise(scenario) -> float:
     return tune_process_noise(scenario)[0]
 
 
-def _resolve(scenario) -> dict:
+def _resolve(scenario: Scenario) -> dict:
     """Scenario hook: an "auto" process noise is searched once, before a study."""
     if scenario.estimator.kalman.process_noise != "auto":
         return {}

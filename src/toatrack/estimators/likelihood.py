@@ -35,10 +35,16 @@ Newton problem (it changes nothing at any realistic noise level).
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from scipy import special
+
+if TYPE_CHECKING:
+    from ..scenario import NoiseSpec
+
+_Var = np.ndarray | float  # an extra Gaussian variance, per row or for all
+_Terms = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _SQRT12 = math.sqrt(12.0)
@@ -63,12 +69,12 @@ class Likelihood(Protocol):
     def variance(self, d: np.ndarray) -> np.ndarray: ...
 
 
-def _mills(z):
+def _mills(z: np.ndarray) -> np.ndarray:
     """phi(z) / Phi(z), stable for very negative z."""
     return np.exp(-0.5 * z * z - _LOG_SQRT_2PI - special.log_ndtr(z))
 
 
-def _normal_score(F):
+def _normal_score(F: np.ndarray) -> np.ndarray:
     return special.ndtri(np.clip(F, _F_LO, _F_HI))
 
 
@@ -77,17 +83,17 @@ class SkewNormal:
 
     name = "skew-normal"
 
-    def __init__(self, sigma_p: float, sigma_s: float, sensing_floor: float = 1e-4):
+    def __init__(self, sigma_p: float, sigma_s: float, sensing_floor: float = 1e-4) -> None:
         self.sigma_p = float(sigma_p)
         self.sigma_s = max(float(sigma_s), float(sensing_floor))
 
-    def _scale(self, d, s):
+    def _scale(self, d: np.ndarray, s: _Var) -> _Terms:
         a = self.sigma_p * d
         w2 = a * a + s * s
         w = np.sqrt(w2)
         return a, w2, w, a / (s * w)
 
-    def terms(self, e, d, extra_var=0.0):
+    def terms(self, e: np.ndarray, d: np.ndarray, extra_var: _Var = 0.0) -> _Terms:
         sp = self.sigma_p
         s = self.sigma_s if np.isscalar(extra_var) and extra_var == 0.0 else np.sqrt(
             self.sigma_s ** 2 + extra_var)
@@ -106,12 +112,12 @@ class SkewNormal:
         g_d = (d * sp * sp / w2) * (1.0 - ew) - (sp * s / (w2 * w)) * e * mills
         return nll, g_e, g_d, h
 
-    def median(self, d):
+    def median(self, d: np.ndarray) -> np.ndarray:
         """Median of e, approximately: the half-normal's (0.674 sigma_p d) when the
         multipath dominates (the sensing noise's 0 otherwise)."""
         return 0.6745 * self.sigma_p * d
 
-    def score(self, e, d, extra_var=0.0):
+    def score(self, e: np.ndarray, d: np.ndarray, extra_var: _Var = 0.0) -> np.ndarray:
         s = np.sqrt(self.sigma_s ** 2 + extra_var)
         a = self.sigma_p * d
         w = np.sqrt(a * a + s * s)
@@ -119,15 +125,15 @@ class SkewNormal:
         F = special.ndtr(x) - 2.0 * special.owens_t(x, a / s)
         return _normal_score(F)
 
-    def mean(self, d):
+    def mean(self, d: np.ndarray) -> np.ndarray:
         return self.sigma_p * d * math.sqrt(2.0 / math.pi)
 
-    def variance(self, d):
+    def variance(self, d: np.ndarray) -> np.ndarray:
         a = self.sigma_p * d
         return a * a * (1.0 - 2.0 / math.pi) + self.sigma_s ** 2
 
 
-def _log_diff_ndtr(hi, lo):
+def _log_diff_ndtr(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
     """log(Phi(hi) - Phi(lo)) for hi > lo, stable on both tails."""
     upper = (hi + lo) > 0.0
     # right tail: Phi(hi) - Phi(lo) = Phi(-lo) - Phi(-hi)
@@ -141,14 +147,14 @@ class UniformMultipath:
 
     name = "uniform-multipath"
 
-    def __init__(self, sigma_p: float, sigma_s: float, sensing_floor: float = 1e-4):
+    def __init__(self, sigma_p: float, sigma_s: float, sensing_floor: float = 1e-4) -> None:
         self.sigma_p = float(sigma_p)
         self.sigma_s = max(float(sigma_s), float(sensing_floor))
 
-    def _A(self, d):
+    def _A(self, d: np.ndarray) -> np.ndarray:
         return np.maximum(_SQRT12 * self.sigma_p * d, 1e-3 * self.sigma_s)
 
-    def terms(self, e, d, extra_var=0.0):
+    def terms(self, e: np.ndarray, d: np.ndarray, extra_var: _Var = 0.0) -> _Terms:
         s = self.sigma_s if np.isscalar(extra_var) and extra_var == 0.0 else np.sqrt(
             self.sigma_s ** 2 + extra_var)
         A = self._A(d)
@@ -164,24 +170,24 @@ class UniformMultipath:
         g_d = g_A * _SQRT12 * self.sigma_p
         return nll, g_e, g_d, np.maximum(h, 1e-12 / (s * s + A * A))
 
-    def score(self, e, d, extra_var=0.0):
+    def score(self, e: np.ndarray, d: np.ndarray, extra_var: _Var = 0.0) -> np.ndarray:
         s = np.sqrt(self.sigma_s ** 2 + extra_var)
         A = self._A(d)
         al, be = e / s, (e - A) / s
 
-        def psi(x):
+        def psi(x: np.ndarray) -> np.ndarray:
             return x * special.ndtr(x) + np.exp(-0.5 * x * x - _LOG_SQRT_2PI)
 
         F = (s / A) * (psi(al) - psi(be))
         return _normal_score(F)
 
-    def mean(self, d):
+    def mean(self, d: np.ndarray) -> np.ndarray:
         return 0.5 * self._A(d)
 
-    def median(self, d):
+    def median(self, d: np.ndarray) -> np.ndarray:
         return 0.5 * self._A(d)
 
-    def variance(self, d):
+    def variance(self, d: np.ndarray) -> np.ndarray:
         A = self._A(d)
         return A * A / 12.0 + self.sigma_s ** 2
 
@@ -192,7 +198,7 @@ class StudentT:
 
     name = "student-t"
 
-    def __init__(self, std: float, dof: float = math.inf, sensing_floor: float = 1e-4):
+    def __init__(self, std: float, dof: float = math.inf, sensing_floor: float = 1e-4) -> None:
         self.std = max(float(std), float(sensing_floor))
         self.dof = float(dof)
         nu = self.dof
@@ -206,7 +212,7 @@ class StudentT:
                        + special.gammaln(nu / 2.0) - special.gammaln((nu + 1.0) / 2.0))
             self._h = (nu + 1.0) / ((nu + 3.0) * self.a ** 2)
 
-    def terms(self, e, d, extra_var=0.0):
+    def terms(self, e: np.ndarray, d: np.ndarray, extra_var: _Var = 0.0) -> _Terms:
         e = np.asarray(e, float)
         zero = np.zeros_like(e)
         if not (np.isscalar(extra_var) and extra_var == 0.0):
@@ -219,7 +225,7 @@ class StudentT:
         nll = self._c + 0.5 * (nu + 1.0) * np.log1p(e * e / (nu * a2))
         return nll, (nu + 1.0) * e / q, zero, np.full_like(e, self._h)
 
-    def _terms_wider(self, e, extra_var):
+    def _terms_wider(self, e: np.ndarray, extra_var: _Var) -> _Terms:
         """terms with extra Gaussian variance: the t's scale widened to the summed variance
         (a t convolved with a Gaussian is not a t; its variance and tail are kept)."""
         nu = self.dof
@@ -233,23 +239,23 @@ class StudentT:
         h = (nu + 1.0) / ((nu + 3.0) * a2)
         return nll, (nu + 1.0) * e / (nu * a2 + e * e), np.zeros_like(e), h + np.zeros_like(e)
 
-    def score(self, e, d, extra_var=0.0):
+    def score(self, e: np.ndarray, d: np.ndarray, extra_var: _Var = 0.0) -> np.ndarray:
         e = np.asarray(e, float)
         if self.gaussian:
             return e / np.sqrt(self.std ** 2 + extra_var)
         scale = np.sqrt(self.a ** 2 + extra_var * (self.dof - 2.0) / self.dof)
         return _normal_score(special.stdtr(self.dof, e / scale))
 
-    def mean(self, d):
+    def mean(self, d: np.ndarray) -> np.ndarray:
         return np.zeros_like(np.asarray(d, float))
 
     median = mean
 
-    def variance(self, d):
+    def variance(self, d: np.ndarray) -> np.ndarray:
         return np.full_like(np.asarray(d, float), self.std ** 2)
 
 
-def likelihood_for(noise, sensing_floor: float = 1e-4) -> Likelihood:
+def likelihood_for(noise: NoiseSpec | None, sensing_floor: float = 1e-4) -> Likelihood:
     """The per-TOA likelihood of a scenario's NoiseSpec (see the module docstring)."""
     if noise is None:
         raise ValueError("likelihood_for: the tracker needs the scenario's noise model "

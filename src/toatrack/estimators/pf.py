@@ -46,7 +46,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING, Any
 
 import msgspec
 import numpy as np
@@ -64,7 +65,7 @@ from .base import (
     vec,
 )
 from .cv_filter import cv_model
-from .epoch import EpochPreparer
+from .epoch import EpochPreparer, PreparedEpoch
 from .pf_likelihood import (
     _ONE,
     _TAIL,
@@ -78,6 +79,9 @@ from .pf_settings import PfSettings
 from .pf_start import start_cloud
 from .registry import EstimatorInfo
 from .sdp import SdpSettings, SdpTracker
+
+if TYPE_CHECKING:
+    from ..scenario import Scenario
 
 __all__ = ["ESTIMATORS", "ParticleFilter", "PfSettings", "marginal_loglik", "_ONE", "_TAIL",
            "_curvature", "_log_ndtr", "_loglik_uniform", "_mills"]
@@ -115,7 +119,7 @@ class ParticleFilter(Estimator):
 
     name = "pf"
 
-    def __init__(self, setup: TrackerSetup, **overrides):
+    def __init__(self, setup: TrackerSetup, **overrides: Any) -> None:
         super().__init__(setup)
         S = setup.settings if setup.settings is not None else PfSettings()
         if not isinstance(S, PfSettings):
@@ -217,7 +221,7 @@ class ParticleFilter(Estimator):
 
     # ------------------------------------------------------------------ likelihood
 
-    def _target_loglik(self, prep, ys: np.ndarray) -> tuple[np.ndarray, int]:
+    def _target_loglik(self, prep: PreparedEpoch, ys: np.ndarray) -> tuple[np.ndarray, int]:
         """log p(target rows and phi rows | particle) with the target's emission time
         integrated out; also the number of rows used. Positions other than the particles
         (the start's search: any number of rows) see each mobile at its cloud's mean."""
@@ -241,7 +245,7 @@ class ParticleFilter(Estimator):
                              newton_steps=self.settings.newton_steps)
         return ll, len(toa)
 
-    def _mobile_loglik(self, prep, k: str) -> np.ndarray:
+    def _mobile_loglik(self, prep: PreparedEpoch, k: str) -> np.ndarray:
         c = self.setup.signal_speed
         er = prep.rows[k]
         D = np.linalg.norm(self._z[k][:, None, :] - er.positions[None], axis=2)
@@ -355,7 +359,7 @@ class ParticleFilter(Estimator):
             sdp_mobiles=dict(sdp_est.sdp_mobiles), rejected=dict(prep.rejected),
             timings={"sdp": t_sdp, "filter": t_all - t_sdp})
 
-    def _command(self, k: str, controls) -> np.ndarray:
+    def _command(self, k: str, controls: Mapping[str, np.ndarray] | None) -> np.ndarray:
         """The velocity mobile k executed over the last epoch: its command, capped at its
         top speed as the vehicle does (none: at rest)."""
         u = controls.get(k) if controls else None
@@ -366,8 +370,8 @@ class ParticleFilter(Estimator):
         speed = float(np.sqrt(u @ u))
         return u * (vmax / speed) if vmax > 0 and speed > vmax else u
 
-    def _fresh_cloud(self, prep, fix: np.ndarray, rng: np.random.Generator,
-                     logw_base: np.ndarray):
+    def _fresh_cloud(self, prep: PreparedEpoch, fix: np.ndarray, rng: np.random.Generator,
+                     logw_base: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """A start without a prior (pf_start.start_cloud: modes of the likelihood found
         from the SDP fix and a scan of the plausible region, a mixture proposal on them),
         velocities from their prior. Returns (positions, velocities, log weights =
@@ -385,7 +389,9 @@ class ParticleFilter(Estimator):
         V = S.initial_velocity_std * rng.standard_normal((n, m))
         return Y, V, logw_base + ll - lq, rows[0]
 
-    def _check_track(self, prep, fix, rng, logw_base, logw) -> tuple[str, np.ndarray | None]:
+    def _check_track(self, prep: PreparedEpoch, fix: np.ndarray, rng: np.random.Generator,
+                     logw_base: np.ndarray, logw: np.ndarray
+                     ) -> tuple[str, np.ndarray | None]:
         """Is the track lost? Cheap screens first (the SDP fix outside the cloud's gate,
         a collapsed effective sample size, no finite likelihood); then a Bayes factor:
         the evidence of this epoch's TOAs under the prediction against a fresh start at
@@ -439,7 +445,7 @@ class _TomlInline(str):
         return str(self)
 
 
-def _toml_value(v) -> str:
+def _toml_value(v: object) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -447,7 +453,7 @@ def _toml_value(v) -> str:
     return repr(v)
 
 
-def _resolve(scenario) -> dict:
+def _resolve(scenario: Scenario) -> dict:
     """Scenario hook: the PCRB's process noise fixed once, and the scenario's SDP settings
     copied into the anchor's (so it solves the same WMMA as the `wmma` estimator)."""
     out: dict = {}

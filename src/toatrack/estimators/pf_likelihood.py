@@ -16,7 +16,7 @@ _TAIL = -30.0  # below: the asymptotic forms (ndtr underflows near -37)
 _ONE = 8.3  # Phi(z) = 1 in double precision above (1 - Phi(8.3) < 2^-53)
 
 
-def _log_ndtr(z):
+def _log_ndtr(z: np.ndarray) -> np.ndarray:
     """log Phi(z): log(ndtr) (half the cost of scipy's log_ndtr), log_ndtr in the far
     left tail."""
     z = np.asarray(z, float)
@@ -28,7 +28,7 @@ def _log_ndtr(z):
     return out
 
 
-def _mills(z):
+def _mills(z: np.ndarray) -> np.ndarray:
     """phi(z) / Phi(z), with its asymptote -z - 1/z ... in the far left tail."""
     z = np.asarray(z, float)
     zc = np.maximum(z, _TAIL)
@@ -96,20 +96,21 @@ def marginal_loglik(a: np.ndarray, d: np.ndarray, *, sigma_p: float, sigma_s: fl
     return const + special.logsumexp(g, b=wts, axis=1)
 
 
-def _curvature(a, lam, h, b):
+def _curvature(a: np.ndarray, lam: np.ndarray, h: np.ndarray, b: np.ndarray) -> np.ndarray:
     """-g''(b) of the emission-time integrand's log (see marginal_loglik)."""
     z = lam * (a - b[:, None])
     m = _mills(z)
     return h + np.sum(lam * lam * m * (z + m), axis=1)
 
 
-def _loglik_uniform(a, d, sigma_p, sigma_s, b_mean, b_std, points):
+def _loglik_uniform(a: np.ndarray, d: np.ndarray, sigma_p: float, sigma_s: float,
+                    b_mean: float, b_std: float, points: int) -> np.ndarray:
     """The uniform variant: f(e; d) = (F(e) - F(e - A)) / A, A = sqrt(12) sigma_p d, F the
     CDF of U[-hs, hs], hs = sqrt(3) sigma_s; supported on e in [-hs, A + hs]."""
     hs = math.sqrt(3.0) * sigma_s
     A = math.sqrt(12.0) * sigma_p * d
 
-    def logf(e):  # e (..., N) with A broadcast
+    def logf(e: np.ndarray) -> np.ndarray:  # e (..., N) with A broadcast
         F = np.clip((e + hs) / (2.0 * hs), 0.0, 1.0)
         Fa = np.clip((e - Ae + hs) / (2.0 * hs), 0.0, 1.0)
         small = Ae < 1e-12 * max(hs, 1e-300)

@@ -157,7 +157,7 @@ class SdpTracker(Estimator):
     """
 
     def __init__(self, setup: TrackerSetup, variant: str = "wmma", *,
-                 capacity: int | None = None, **overrides):
+                 capacity: int | None = None, **overrides) -> None:
         super().__init__(setup)
         if variant not in VARIANTS:
             raise ValueError(f"unknown SDP variant {variant!r}; choose from {', '.join(VARIANTS)}")

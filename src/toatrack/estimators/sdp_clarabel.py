@@ -263,7 +263,7 @@ class ClarabelBackend:
 
     def __init__(self, *, reuse: bool = True, equilibrate: bool = False,
                  generation_rows: int = 0, initial_rows: int | None = None,
-                 rows_per_round: int | None = None, violation_tol: float = 1e-7):
+                 rows_per_round: int | None = None, violation_tol: float = 1e-7) -> None:
         if reuse and equilibrate:
             raise ValueError("a reused solver keeps its first equilibration: "
                              "reuse needs equilibrate=False")

@@ -18,7 +18,7 @@ class CvxpyProgram:
     one phi row per mobile; a single eps bounds every row (eq. 20, 22 or 24/27)."""
 
     def __init__(self, dim: int, n_emit: int, cap: int, joint: bool, relaxation: str,
-                 linear_box: bool, trust: float, tiebreak: float = 0.0):
+                 linear_box: bool, trust: float, tiebreak: float = 0.0) -> None:
         import cvxpy as cp
 
         m, k = dim, dim + 3
@@ -92,7 +92,7 @@ class CvxpyProgram:
             cons += [phi <= eps, phi >= -eps]
         self.problem = cp.Problem(cp.Minimize(objective), cons)
 
-    def fill(self, problem: Problem):
+    def fill(self, problem: Problem) -> None:
         """Set every Parameter from numpy (no recompilation); rows beyond a block's count
         are zero rows (|0| <= eps), a phi weight 0 masks its row."""
         m, cap = self.dim, self.cap
@@ -164,7 +164,7 @@ class CvxpyBackend:
     update the previous solver in place, keeping its first equilibration, and the answer
     would depend on what was solved before."""
 
-    def __init__(self, capacity: int = 0):
+    def __init__(self, capacity: int = 0) -> None:
         self.capacity = int(capacity)
         self.programs: dict[tuple, CvxpyProgram] = {}
 

@@ -77,7 +77,7 @@ class OffsetPosterior:
 
     __slots__ = ("b", "var", "log_evidence", "evaluations")
 
-    def __init__(self, b: float, var: float, log_evidence: float, evaluations: int):
+    def __init__(self, b: float, var: float, log_evidence: float, evaluations: int) -> None:
         self.b, self.var, self.log_evidence, self.evaluations = b, var, log_evidence, evaluations
 
 

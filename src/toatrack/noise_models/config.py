@@ -3,11 +3,15 @@ decoded, with errors that name the field."""
 
 from __future__ import annotations
 
+from typing import Any, TypeVar
+
 import msgspec
 
 from .interface import NoiseConfigError, NoiseModel
 from .paper import PaperNoise
 from .uwb import UwbNoise
+
+_S = TypeVar("_S", PaperNoise, UwbNoise)
 
 MODELS = ("paper", "uwb")
 
@@ -23,7 +27,7 @@ def parse_paper_table(table: dict, path: str = "noise") -> PaperNoise:
     return _convert({k: table[k] for k in keys if k in table}, PaperNoise, path)
 
 
-def _convert(table: dict, cls, path: str):
+def _convert(table: dict, cls: type[_S], path: str) -> _S:
     if not isinstance(table, dict):
         raise NoiseConfigError(path, f"must be a table, got {table!r}")
     try:
@@ -39,7 +43,7 @@ def _convert(table: dict, cls, path: str):
         raise NoiseConfigError(field_path, why) from exc
 
 
-def noise_model_for(spec) -> NoiseModel:
+def noise_model_for(spec: Any) -> NoiseModel:
     """The noise model a scenario's noise section asks for.
 
     Accepts today's scenario.NoiseSpec (-> paper) and, once scenario.py carries them, a

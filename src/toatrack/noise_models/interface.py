@@ -4,7 +4,7 @@ raises, and the two helpers the parameter structs share (finite fields, field me
 from __future__ import annotations
 
 import math
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 import msgspec
 import numpy as np
@@ -23,7 +23,7 @@ class NoiseModel(Protocol):
 
     def describe(self) -> str: ...
 
-    def toa_information(self, distances) -> np.ndarray | None: ...
+    def toa_information(self, distances: np.ndarray) -> np.ndarray | None: ...
 
     def bound_note(self) -> str: ...
 
@@ -31,7 +31,7 @@ class NoiseModel(Protocol):
 class NoiseConfigError(ValueError):
     """A noise table is wrong; `field` is its dotted path (e.g. noise.uwb.jitter_std)."""
 
-    def __init__(self, field_path: str, why: str):
+    def __init__(self, field_path: str, why: str) -> None:
         self.field = field_path
         self.why = why
         super().__init__(f"{field_path}: {why}")
@@ -44,5 +44,5 @@ def _finite(struct: msgspec.Struct) -> None:
             raise ValueError(f"{name} must be finite, got {v}")
 
 
-def _meta(description: str, **bounds) -> msgspec.Meta:
+def _meta(description: str, **bounds: Any) -> msgspec.Meta:
     return msgspec.Meta(description=description, **bounds)

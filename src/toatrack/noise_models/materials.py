@@ -33,7 +33,7 @@ class Material(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     reflection_mean: Annotated[float, _meta("mean of a reflected-path jump (m)")] = 0.0
     reflection_std: Annotated[float, _meta("std of a reflected-path jump (m)", ge=0.0)] = 0.0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _finite(self)
         if self.extra_max < self.extra_min:
             raise ValueError(f"extra_max ({self.extra_max}) must be >= extra_min "
@@ -72,7 +72,7 @@ class ScriptedEvent(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     epochs: Annotated[int, _meta("number of epochs", ge=1)] = 1
     offset: Annotated[float, _meta("metres added to the range")] = 0.0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _finite(self)
         parse_entity(self.receiver)
         parse_entity(self.emitter)

@@ -4,7 +4,7 @@ the noise models existed."""
 
 from __future__ import annotations
 
-from typing import Annotated, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import msgspec
 import numpy as np
@@ -31,11 +31,11 @@ class PaperNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         "half-normal |N| multipath + Gaussian sensing, or uniform of the same variance")
     ] = "half-normal"
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _finite(self)
 
     @classmethod
-    def from_spec(cls, spec) -> PaperNoise:
+    def from_spec(cls, spec: Any) -> PaperNoise:
         """From scenario.NoiseSpec (or anything with multipath_db, sensing_db, distribution)."""
         return cls(multipath_db=float(spec.multipath_db), sensing_db=float(spec.sensing_db),
                    distribution=spec.distribution)
@@ -48,14 +48,16 @@ class PaperNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def sigma_s(self) -> float:
         return float(10.0 ** (-self.sensing_db / 20.0))
 
-    def measured_range(self, seed, epoch, receiver, emitter, distance) -> float:
+    def measured_range(self, seed: int, epoch: int, receiver: str, emitter: str,
+                       distance: float) -> float:
         rng = keyed_rng(seed, epoch, STREAM_TOA, receiver, emitter)
         m_unit, s_unit = unit_draws(self.distribution, rng)
         n = self.sigma_p * m_unit
         eps = self.sigma_s * s_unit
         return distance * (1.0 + n) + eps  # the arithmetic of eq. (1), as always
 
-    def range_error(self, seed, epoch, receiver, emitter, distance) -> float:
+    def range_error(self, seed: int, epoch: int, receiver: str, emitter: str,
+                    distance: float) -> float:
         return self.measured_range(seed, epoch, receiver, emitter, distance) - distance
 
     def describe(self) -> str:
@@ -64,7 +66,7 @@ class PaperNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                 f"({self.multipath_db:g} dB); sensing s_s = {self.sigma_s:.3g} m "
                 f"({self.sensing_db:g} dB), {self.distribution}")
 
-    def toa_information(self, distances) -> np.ndarray | None:
+    def toa_information(self, distances: np.ndarray) -> np.ndarray | None:
         """Exact per-TOA information over (d, t0) from noise_info's skew-normal quadrature; None
         for uniform noise (hard edges that move with d and t0: no Fisher information)."""
         if self.distribution == "uniform":

@@ -120,7 +120,7 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     events: Annotated[tuple[ScriptedEvent, ...], _meta(
         "known offsets on given links and epochs (tests, what-if)")] = ()
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _finite(self)
         if self.nlos_start_probability > 0.0 and not any(m.weight > 0 for m in self.materials):
             raise ValueError("nlos_start_probability > 0 needs a material with weight > 0")
@@ -130,10 +130,12 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     # ------------------------------------------------------------------ draws
 
-    def measured_range(self, seed, epoch, receiver, emitter, distance) -> float:
+    def measured_range(self, seed: int, epoch: int, receiver: str, emitter: str,
+                       distance: float) -> float:
         return distance + self.range_error(seed, epoch, receiver, emitter, distance)
 
-    def range_error(self, seed, epoch, receiver, emitter, distance=0.0) -> float:
+    def range_error(self, seed: int, epoch: int, receiver: str, emitter: str,
+                    distance: float = 0.0) -> float:
         """The range error (m); independent of the distance (constant scale, see fit)."""
         return self.link_state(seed, epoch, receiver, emitter).error
 
@@ -161,7 +163,7 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                          glitch=glitch, reflection=reflection, scripted=float(scripted),
                          error=float(error))
 
-    def _stale(self, seed, epoch, receiver, emitter) -> bool:
+    def _stale(self, seed: int, epoch: int, receiver: str, emitter: str) -> bool:
         if self.stale_probability == 0.0:
             return False
         if self.stale_scope == "emission":
@@ -255,7 +257,7 @@ class UwbNoise(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         g = self.glitch_rate
         return float(sum(p * ((1.0 - g) * i + g * _stam(i, ig)) for p, i in atoms))
 
-    def toa_information(self, distances) -> np.ndarray | None:
+    def toa_information(self, distances: np.ndarray) -> np.ndarray | None:
         """(N, 2, 2) information over (d, t0), or None with stale repeats (see bound_note).
 
         The error does not depend on d (constant scale), so d and t0 enter only through
@@ -291,7 +293,7 @@ def _mixture_unit_information(w: float, k: float) -> float:
     s1 = 1.0 / math.sqrt(1.0 - w + w * k * k)
     s2 = k * s1
 
-    def integrand(x):
+    def integrand(x: float) -> float:
         a = (1.0 - w) * math.exp(-0.5 * (x / s1) ** 2) / s1
         b = w * math.exp(-0.5 * (x / s2) ** 2) / s2
         f = a + b
@@ -311,7 +313,8 @@ def _emission_stale_u(seed: int, epoch: int, emitter: str) -> float:
     return float(keyed_rng(seed, epoch, STREAM_STALE, emitter).random())
 
 
-def _sample_draws(model: UwbNoise, seed, epoch, receiver, emitter):
+def _sample_draws(model: UwbNoise, seed: int, epoch: int, receiver: str, emitter: str
+                  ) -> tuple[float, float, float, float]:
     """(u_stale, jitter unit, u_reflection, z_reflection) of one sample, in a fixed order."""
     rng = keyed_rng(seed, epoch, STREAM_TOA, receiver, emitter)
     u_stale = float(rng.random())
@@ -338,7 +341,7 @@ class _LinkSchedule:
     receiver: str
     emitter: str
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         m = self.model
         z = keyed_rng(self.seed, 0, STREAM_BIAS, self.receiver, self.emitter).standard_normal()
         self.bias0 = float(m.bias_std * z)
@@ -426,7 +429,7 @@ class _LinkSchedule:
                     latest, offset = int(starts[i]), -float(mags[i, epoch - starts[i]])
         return offset
 
-    def _glitch_block(self, block: int):
+    def _glitch_block(self, block: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if block not in self.glitch_blocks:
             m = self.model
             mean_run = 0.5 * (m.glitch_max_run + 1)

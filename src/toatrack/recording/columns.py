@@ -36,38 +36,38 @@ class Archetypes:
             self.Points, self.Strips, self.Arrows = rr.Points2D, rr.LineStrips2D, rr.Arrows2D
 
 
-def _scalar(values, a):
+def _scalar(values: list, a: Archetypes) -> Any:
     return rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
 
 
-def _point(values, a):
+def _point(values: list, a: Archetypes) -> Any:
     return a.Points.columns(positions=np.asarray(values, dtype=np.float32).reshape(-1, a.dim))
 
 
-def _strip(values, a):
+def _strip(values: list, a: Archetypes) -> Any:
     return a.Strips.columns(strips=[np.asarray(v, dtype=np.float32) for v in values])
 
 
-def _arrow(values, a):
+def _arrow(values: list, a: Archetypes) -> Any:
     return a.Arrows.columns(origins=np.asarray([v[0] for v in values], dtype=np.float32),
                             vectors=np.asarray([v[1] for v in values], dtype=np.float32))
 
 
-def _text(values, a):
+def _text(values: list, a: Archetypes) -> Any:
     return rr.TextLog.columns(text=[v[0] for v in values], level=[v[1] for v in values])
 
 
-def _blob(values, a):
+def _blob(values: list, a: Archetypes) -> Any:
     return rr.AnyValues.columns(msgpack=list(values))
 
 
-def _any(values, a):
+def _any(values: list, a: Archetypes) -> Any:
     keys = list(values[0])
     cols: dict[str, Any] = {k: [v[k] for v in values] for k in keys}  # one column per key
     return rr.AnyValues.columns(**cols)
 
 
-def _ellipsoid(values, a):
+def _ellipsoid(values: list, a: Archetypes) -> Any:
     return rr.Ellipsoids3D.columns(centers=np.asarray([v[0] for v in values]),
                                    half_sizes=np.asarray([v[1] for v in values]),
                                    quaternions=np.asarray([v[2] for v in values]))
@@ -97,7 +97,7 @@ class Columns:
     def __len__(self) -> int:
         return self._n
 
-    def add(self, path: str, kind: str, epoch: int, wall: float | None, value) -> None:
+    def add(self, path: str, kind: str, epoch: int, wall: float | None, value: Any) -> None:
         key = (path, kind, wall is not None)
         rows = self._rows.get(key)
         if rows is None:

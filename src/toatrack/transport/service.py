@@ -25,6 +25,8 @@ from .process import (
     StallWatch,
     adopt_parent,
 )
+from types import TracebackType
+from typing import Optional, Type
 
 # what the run's data travels with: a sender waits rather than drops when a link is busy,
 # so what fusion, the navigator and the recorder count is what was sent (Zenoh's default
@@ -47,7 +49,7 @@ class Service:
     def __init__(self, name: str, ident: str | int, args: argparse.Namespace,
                  mode: str = "peer", run: str | None = None,
                  exit_deadline_s: float = EXIT_DEADLINE_S,
-                 parent_death_signal: int = signal.SIGKILL):
+                 parent_death_signal: int = signal.SIGKILL) -> None:
         # SIGKILL by default: when the runner is gone nobody needs a clean exit, and the
         # kernel's kill cannot be stalled (a Python handler, or our exit timers, can be, by
         # a thread stuck in native code holding the GIL). The recorder asks for SIGTERM: it
@@ -99,7 +101,7 @@ class Service:
         if not first:
             return
 
-        def handler(signum, _frame):
+        def handler(signum, _frame) -> None:
             for svc in list(Service._in_process):
                 svc._on_signal(signum)
 
@@ -158,7 +160,7 @@ class Service:
     def __enter__(self) -> Service:
         return self
 
-    def __exit__(self, exc_type, _exc, _tb) -> None:
+    def __exit__(self, exc_type: Optional[Type[BaseException]], _exc: Optional[BaseException], _tb: Optional[TracebackType]) -> None:
         # leaving the block normally, or by SystemExit / Ctrl-C, is a planned stop; an
         # exception is not (the service is reported lost)
         self.close(planned=exc_type is None or issubclass(exc_type, (SystemExit,

@@ -31,7 +31,7 @@ class DelayModel:
     `sigma`) or exponential (mean `scale`). Its own RNG: delays never touch the noise."""
 
     def __init__(self, kind: str = "lognormal", base_ms: float = 1.0, scale_ms: float = 3.0,
-                 sigma: float = 1.0, seed: int | list[int] = 0):
+                 sigma: float = 1.0, seed: int | list[int] = 0) -> None:
         if kind not in JITTERS:
             raise ValueError(f"jitter must be one of {', '.join(JITTERS)}")
         self.kind, self.base, self.scale, self.sigma = kind, base_ms / 1e3, scale_ms / 1e3, sigma
@@ -50,7 +50,7 @@ class DelayModel:
 class AnchorSensor:
     """TOA of an emission at this anchor: the same keyed draw as the offline simulator."""
 
-    def __init__(self, sc: Scenario, index: int, run: str, seed: int | None = None):
+    def __init__(self, sc: Scenario, index: int, run: str, seed: int | None = None) -> None:
         if not 0 <= index < len(sc.anchors):
             raise ValueError(f"anchor index {index} not in 0..{len(sc.anchors) - 1}")
         self.id = anchor_id(index)
@@ -91,7 +91,7 @@ class DelayQueue:
     """Items released at their due wall time; thread-safe. pop_due blocks until the
     earliest item is due, a new item comes (it may be due sooner) or wake() is called."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._heap: list = []
         self._n = 0
         self._cv = threading.Condition()

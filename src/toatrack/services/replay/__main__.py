@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         pub_truth = session.declare_publisher(truth_key(run),
                                               encoding=messages.ENCODINGS[messages.EMISSION])
 
-        def put(kind, msg, _sent):
+        def put(kind, msg, _sent) -> None:
             if kind == "tdoa":
                 pub_pair.put(pair_messages.encode(msg))
             else:
