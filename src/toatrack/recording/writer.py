@@ -16,7 +16,8 @@ import weakref
 from collections import OrderedDict
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Optional, Type, TYPE_CHECKING
+from types import TracebackType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -32,7 +33,6 @@ from .columns import Archetypes, Columns
 from .events import RateLimit, StatusEvents
 from .styles import Styler
 from .viewer import DEFAULT_VIEWER_PORT, spawn_viewer, viewer_url
-from types import TracebackType
 
 if TYPE_CHECKING:
     from .. import model
@@ -492,7 +492,8 @@ class RunRecording:
     def __enter__(self) -> RunRecording:
         return self
 
-    def __exit__(self, exc_type: Optional[Type[BaseException]], exc: Optional[BaseException], tb: Optional[TracebackType]) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         self.close()
 
 

@@ -12,6 +12,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable
+from types import TracebackType
 
 import zenoh
 
@@ -25,8 +26,6 @@ from .process import (
     StallWatch,
     adopt_parent,
 )
-from types import TracebackType
-from typing import Optional, Type
 
 # what the run's data travels with: a sender waits rather than drops when a link is busy,
 # so what fusion, the navigator and the recorder count is what was sent (Zenoh's default
@@ -160,7 +159,8 @@ class Service:
     def __enter__(self) -> Service:
         return self
 
-    def __exit__(self, exc_type: Optional[Type[BaseException]], _exc: Optional[BaseException], _tb: Optional[TracebackType]) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, _exc: BaseException | None,
+                 _tb: TracebackType | None) -> None:
         # leaving the block normally, or by SystemExit / Ctrl-C, is a planned stop; an
         # exception is not (the service is reported lost)
         self.close(planned=exc_type is None or issubclass(exc_type, (SystemExit,
