@@ -38,13 +38,24 @@ import shutil
 import sys
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.types import (
+    CertificateIssuerPrivateKeyTypes,
+    PrivateKeyTypes,
+)
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from .identity import CA_CERT, CA_KEY, POLICY, ROUTER_CONFIG, Identity, SecurityError
+
+if TYPE_CHECKING:
+    from .services.topology import Node
+
+_Key = ec.EllipticCurvePrivateKey  # every key this module makes
+_SigningKey = CertificateIssuerPrivateKeyTypes  # a CA's key, as loaded back
 
 DEFAULT_SANS = ("127.0.0.1", "localhost")
 DEFAULT_DAYS = 1.0  # certificate lifetime: a run lasts minutes (issue 15: was 30 days)
@@ -75,7 +86,7 @@ def _validity(days: float) -> tuple[dt.datetime, dt.datetime]:
     return now - dt.timedelta(minutes=5), now + dt.timedelta(days=days)  # 5 min clock skew
 
 
-def make_ca(label: str, days: float = DEFAULT_DAYS):
+def make_ca(label: str, days: float = DEFAULT_DAYS) -> tuple[x509.Certificate, _Key]:
     """(certificate, private key) of a new CA that can sign leaves only (path length 0)."""
     key = ec.generate_private_key(ec.SECP256R1())
     start, end = _validity(days)
@@ -95,8 +106,9 @@ def make_ca(label: str, days: float = DEFAULT_DAYS):
     return cert, key
 
 
-def issue(ca_cert, ca_key, common_name: str, sans: Iterable[str] = DEFAULT_SANS,
-          days: float = DEFAULT_DAYS):
+def issue(ca_cert: x509.Certificate, ca_key: _SigningKey, common_name: str,
+          sans: Iterable[str] = DEFAULT_SANS, days: float = DEFAULT_DAYS
+          ) -> tuple[x509.Certificate, _Key]:
     """(certificate, private key) of a leaf for `common_name`, signed by the CA."""
     key = ec.generate_private_key(ec.SECP256R1())
     start, end = _validity(days)
@@ -121,11 +133,11 @@ def issue(ca_cert, ca_key, common_name: str, sans: Iterable[str] = DEFAULT_SANS,
     return cert, key
 
 
-def _write_cert(cert, path: Path) -> None:
+def _write_cert(cert: x509.Certificate, path: Path) -> None:
     path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
 
-def _write_key(key, path: Path) -> None:
+def _write_key(key: PrivateKeyTypes, path: Path) -> None:
     """A private key, created 0600 (never world-readable, not even for a moment)."""
     data = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                              serialization.NoEncryption())
@@ -146,12 +158,15 @@ def _ca_key_paths(directory: Path, ca_dir: Path | None) -> list[Path]:
     return [(ca_dir or ca_dir_of(directory)) / CA_KEY, directory / CA_KEY]
 
 
-def _load_ca(directory: Path, ca_dir: Path | None = None):
+def _load_ca(directory: Path, ca_dir: Path | None = None
+             ) -> tuple[x509.Certificate, _SigningKey | None]:
     """(CA certificate, its private key or None when it was deleted)."""
     cert = x509.load_pem_x509_certificate((directory / CA_CERT).read_bytes())
     for path in _ca_key_paths(directory, ca_dir):
         if path.is_file():
-            return cert, serialization.load_pem_private_key(path.read_bytes(), None)
+            # the CA's key as this module wrote it (an EC key)
+            return cert, cast(_SigningKey,
+                              serialization.load_pem_private_key(path.read_bytes(), None))
     return cert, None
 
 
@@ -222,7 +237,7 @@ def router_config(ident: Identity, policy: dict, listen: Iterable[str], *,
             "access_control": policy}
 
 
-def write_run(directory: Path | str, table, run_id: str, *, sans: Iterable[str] = (),
+def write_run(directory: Path | str, table: list[Node], run_id: str, *, sans: Iterable[str] = (),
               router_sans: Iterable[str] = (),
               router_listen: Iterable[str] = ("tls/127.0.0.1:7447",),
               root: str | Path | None = None, peers: bool = False,
@@ -289,7 +304,7 @@ def issue_observer(directory: Path | str, name: str = "default", *,
 
 
 def generate_run(directory: Path | str, scenario: str = "example1", run_id: str = "default",
-                 *, overrides=(), **kw) -> Path:
+                 *, overrides: Iterable[str] = (), **kw: Any) -> Path:
     """`write_run` for a scenario's node table."""
     from .scenario import load_scenario
     from .services import topology

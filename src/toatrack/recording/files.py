@@ -17,8 +17,11 @@ import sys
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 from . import layout as L
+
+Where = Path | str | Iterable[Path | str]  # a recording: its first segment, or segments
 
 _SEGMENT_RE = re.compile(r"^(?P<stem>.+?)(?:\.(?P<n>\d+))?\.rrd$")
 
@@ -56,7 +59,7 @@ def next_segment(first: Path | str) -> tuple[Path, int]:
     return segment_path(first, i), i
 
 
-def segments(path: Path | str | Iterable[Path | str]) -> list[Path]:
+def segments(path: Where) -> list[Path]:
     """Every segment of a recording, in order: given its first segment (or any segment),
     the run directory (its `<dir name>.rrd` recording, else every *.rrd in it); a list of
     files is taken as it is."""
@@ -102,12 +105,12 @@ def _chunks_one(seg: Path) -> Iterator:
             f"{seg.parent}` or toatrack.recording.repair()") from exc
 
 
-def _chunks(path) -> Iterator:
+def _chunks(path: Where) -> Iterator[Any]:
     for seg in segments(path):
         yield from _chunks_one(seg)
 
 
-def read_entities(path, timeline: str = "epoch") -> dict[str, set[int]]:
+def read_entities(path: Where, timeline: str = "epoch") -> dict[str, set[int]]:
     """Entity path (no leading "/") -> the set of `timeline` values it has data at, over
     every segment.
 
@@ -126,13 +129,13 @@ def read_entities(path, timeline: str = "epoch") -> dict[str, set[int]]:
     return out
 
 
-def read_static_entities(path) -> set[str]:
+def read_static_entities(path: Where) -> set[str]:
     """Entity paths (no leading "/") that hold static data."""
     return {c.entity_path.lstrip("/") for c in _chunks(path)
             if c.is_static and not c.entity_path.lstrip("/").startswith("__")}
 
 
-def read_events(path) -> list[str]:
+def read_events(path: Where) -> list[str]:
     """The lines of the `events` text log, segment by segment, in epoch order."""
     rows = []
     for seg_index, seg in enumerate(segments(path)):
@@ -147,7 +150,7 @@ def read_events(path) -> list[str]:
     return [r[3] for r in sorted(rows, key=lambda r: r[:3])]
 
 
-def read_blobs(path, entity: str) -> list[tuple[int, int, str, bytes]]:
+def read_blobs(path: Where, entity: str) -> list[tuple[int, int, str, bytes]]:
     """(segment index, epoch, entity, bytes) of every msgpack row at `entity` (or under it, when it
     ends with "/"), in the order they were logged."""
     prefix = entity.endswith("/")
@@ -210,7 +213,7 @@ def optimize(path: Path | str, timeout_s: float = 300.0) -> None:
     os.replace(tmp, path)
 
 
-def verify(path, timeout_s: float = 60.0) -> None:
+def verify(path: Where, timeout_s: float = 60.0) -> None:
     """Run `rerun rrd verify` on every segment; raise RuntimeError with its output if it
     fails."""
     for seg in segments(path):
@@ -220,7 +223,7 @@ def verify(path, timeout_s: float = 60.0) -> None:
                                f"{proc.stdout}{proc.stderr}")
 
 
-def repair(path: Path | str | Iterable[Path | str], timeout_s: float = 300.0) -> dict:
+def repair(path: Where, timeout_s: float = 300.0) -> dict:
     """Make every segment of a recording complete: a segment that fails `rerun rrd verify`
     (no footer, or a last message cut short by a kill) is rewritten by `rerun rrd optimize`,
     which keeps every whole chunk and adds the footer. Atomic per segment.

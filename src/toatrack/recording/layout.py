@@ -8,8 +8,10 @@ name entities only through these functions.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 # ------------------------------------------------------------------------------ colours
 
@@ -163,7 +165,7 @@ def true_range_path(k: int) -> str:
     return f"metrics/range/true/{k}"
 
 
-def trail_paths(mobiles) -> list[str]:
+def trail_paths(mobiles: Iterable[object]) -> list[str]:
     """The trail entities the blueprint shows over (-inf, cursor]."""
     out = ["world/target/truth_trail", "world/target/estimate_trail"]
     for k in mobiles:
@@ -174,7 +176,8 @@ def trail_paths(mobiles) -> list[str]:
 # ------------------------------------------------------------------------------ geometry
 
 
-def ellipse(center, cov, sigmas: float = COVARIANCE_SIGMAS) -> np.ndarray | None:
+def ellipse(center: ArrayLike, cov: ArrayLike, sigmas: float = COVARIANCE_SIGMAS
+            ) -> np.ndarray | None:
     """The sigmas-contour of a 2-D covariance as a closed polyline (49 x 2), None if the
     covariance is not positive semi-definite and finite."""
     c = np.asarray(cov, dtype=float)[:2, :2]
@@ -187,7 +190,8 @@ def ellipse(center, cov, sigmas: float = COVARIANCE_SIGMAS) -> np.ndarray | None
     return np.asarray(center, dtype=float)[:2] + (UNIT_CIRCLE * axes) @ v.T
 
 
-def ellipsoid(cov, sigmas: float = COVARIANCE_SIGMAS):
+def ellipsoid(cov: ArrayLike, sigmas: float = COVARIANCE_SIGMAS
+              ) -> tuple[np.ndarray, np.ndarray] | None:
     """(half sizes, rotation quaternion xyzw) of a 3-D covariance's sigmas-ellipsoid, None
     if it is not positive semi-definite and finite."""
     c = np.asarray(cov, dtype=float)[:3, :3]

@@ -17,11 +17,12 @@ from collections import OrderedDict
 from collections.abc import Iterable
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from numpy.typing import ArrayLike
 
 from .. import messages
 from ..model import TARGET_ID
@@ -170,13 +171,13 @@ class RunRecording:
 
     # ------------------------------------------------------------------ internals
 
-    def _vec(self, p) -> np.ndarray:
+    def _vec(self, p: ArrayLike) -> np.ndarray:
         a = np.asarray(p, dtype=np.float64).reshape(-1)
         if a.shape[0] < self.dimension:
             raise ValueError(f"expected a {self.dimension}-vector, got {a.tolist()}")
         return a[: self.dimension]
 
-    def _row(self, path: str, kind: str, epoch: int, wall: float | None, value) -> None:
+    def _row(self, path: str, kind: str, epoch: int, wall: float | None, value: Any) -> None:
         if epoch > self._last_epoch:
             self._last_epoch = epoch
         self._cols.add(path, kind, epoch, wall, value)
@@ -222,15 +223,16 @@ class RunRecording:
         self._row(L.EVENTS, "text", epoch, wall, (text, lvl))
         self.counts["event"] += 1
 
-    def _covariance(self, base: str, epoch: int, wall, center: np.ndarray, cov) -> None:
+    def _covariance(self, base: str, epoch: int, wall: float | None, center: np.ndarray,
+                    cov: ArrayLike) -> None:
         if self.dimension == 3:
             e = L.ellipsoid(cov)
             if e is not None:
                 self._row(base + "/covariance", "ellipsoid", epoch, wall, (center, e[0], e[1]))
         else:
-            e = L.ellipse(center, cov)
-            if e is not None:
-                self._row(base + "/covariance", "strip", epoch, wall, e)
+            strip = L.ellipse(center, cov)
+            if strip is not None:
+                self._row(base + "/covariance", "strip", epoch, wall, strip)
 
     # ------------------------------------------------------------------ public API
 
@@ -244,7 +246,7 @@ class RunRecording:
             pos, labels=ids, colors=[L.ANCHOR_COLOR], radii=[L.POINT_ANCHOR], show_labels=True),
             static=True)
 
-    def log_blob(self, path: str, epoch: int, obj, wall_time: float | None = None) -> None:
+    def log_blob(self, path: str, epoch: int, obj: Any, wall_time: float | None = None) -> None:
         """A msgpack-packed object (or bytes) at `path` (the recorder/** data)."""
         if self._closed:
             return
@@ -258,7 +260,8 @@ class RunRecording:
         self.log_blob(f"{L.MESSAGES}/{msg.kind}", msg.epoch,
                       payload if payload is not None else messages.encode(msg), wall_time)
 
-    def log_truth(self, epoch: int, emitter: str, position, velocity=None,
+    def log_truth(self, epoch: int, emitter: str, position: ArrayLike,
+                  velocity: ArrayLike | None = None,
                   wall_time: float | None = None,
                   message: messages.Emission | None = None) -> None:
         """True position of an emitter ("target/0", "mobile/k") at `epoch`: point + trail.
@@ -317,7 +320,8 @@ class RunRecording:
                 self._text(epoch, wall_time,
                            f"epoch {epoch}: late TOA from {receiver} for {emitter}{more}", "WARN")
 
-    def log_estimate(self, epoch: int, estimate: model.Estimate, truth_target=None,
+    def log_estimate(self, epoch: int, estimate: model.Estimate,
+                     truth_target: ArrayLike | None = None,
                      truth_mobiles: dict | None = None, latency_s: float | None = None,
                      wall_time: float | None = None,
                      message: messages.EstimateMsg | None = None) -> None:
@@ -386,7 +390,7 @@ class RunRecording:
             self._text(epoch, w, *line)
         self.counts["estimate"] += 1
 
-    def _log_rejected(self, epoch: int, wall, rejected: dict[str, int]) -> None:
+    def _log_rejected(self, epoch: int, wall: float | None, rejected: dict[str, int]) -> None:
         if not rejected:
             return
         for why, n in sorted(rejected.items()):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterable
 
 from ...scenario import load_scenario
 from ...transport import RECORDER_EXIT_DEADLINE_S
@@ -31,7 +32,7 @@ def _q(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def _flow(items) -> str:
+def _flow(items: Iterable[str]) -> str:
     return "[" + ", ".join(_q(a) for a in items) + "]"
 
 

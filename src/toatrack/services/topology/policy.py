@@ -3,11 +3,14 @@ deny, each role allowed only its own keys, subjects by certificate common name."
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
+
 from ..state import adv_keys
 from .table import ACL_MESSAGES, OBSERVER, Node, _node
 
 
-def _adv_grants(n: Node, keys) -> list[tuple[str, list[str]]]:
+def _adv_grants(n: Node, keys: Callable[[Iterable[str]], list[str]]
+                ) -> list[tuple[str, list[str]]]:
     """What zenoh.ext's caches need (services/state.py), on the `@adv` keys of a node's
     own data only: a publisher's cache queryable, its replies (samples on its own keys) and
     its liveliness token; a subscriber's history queries and its watch of the publishers'
@@ -41,7 +44,7 @@ def access_policy(table: list[Node], run: str, *, peers: bool = False,
     `observer`, the read-only observer subject (ROLES["observer"]) is in it too."""
     pre = f"toatrack/{run}"
 
-    def keys(ks):
+    def keys(ks: Iterable[str]) -> list[str]:
         return [f"{pre}/{k}" for k in ks]
 
     rules = [{"id": "egress", "permission": "allow", "flows": ["egress"],

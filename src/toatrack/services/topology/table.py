@@ -4,7 +4,9 @@ processes, and the flags each is started with (the same for the runner and compo
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
+from typing import Any
 
 from ...scenario import Scenario
 from ..state import STORE_KEYS
@@ -137,14 +139,16 @@ class Node:
         return f"{self.service}-{self.ident}"
 
 
+Args = Iterable[str]  # a service's extra flags
+
 ProcessSpec = Node  # the runner's name for a node it starts
 
 
-def _node(service: str, ident: int | str, args=()) -> Node:
+def _node(service: str, ident: int | str, args: Iterable[str] = ()) -> Node:
     r = ROLES[service]
     i = str(ident)
 
-    def fill(keys):
+    def fill(keys: Iterable[str]) -> tuple[str, ...]:
         return tuple(k.replace("{id}", i) for k in keys)
 
     name = f"{service}-{i}" if service in ("anchor", "mobile") else service
@@ -160,7 +164,7 @@ def _stages() -> dict[str, int]:
     """Role -> start stage: 0 without dependencies, else 1 + the latest one it waits on."""
     out: dict[str, int] = {}
 
-    def stage(role: str, seen=()) -> int:
+    def stage(role: str, seen: tuple[str, ...] = ()) -> int:
         if role in seen:
             raise ValueError(f"start dependencies loop through {role}")
         if role not in out:
@@ -173,8 +177,9 @@ def _stages() -> dict[str, int]:
     return out
 
 
-def nodes(sc: Scenario, *, fusion_args=(), anchor_args=(), target_args=(),
-          recorder_args=(), mobile_args=(), navigator_args=(),
+def nodes(sc: Scenario, *, fusion_args: Args = (), anchor_args: Args = (),
+          target_args: Args = (), recorder_args: Args = (), mobile_args: Args = (),
+          navigator_args: Args = (),
           include_runner: bool = False) -> list[Node]:
     """The run's node table for a scenario, in start order."""
     st = _stages()
@@ -191,7 +196,7 @@ def nodes(sc: Scenario, *, fusion_args=(), anchor_args=(), target_args=(),
                   key=lambda n: n.stage)  # stable: the order above within a stage
 
 
-def plan(sc: Scenario, **kw) -> list[Node]:
+def plan(sc: Scenario, **kw: Any) -> list[Node]:
     """The processes a run starts (every node but the runner), in start order."""
     return [n for n in nodes(sc, **kw) if n.process]
 
@@ -257,8 +262,8 @@ def processes(table: list[Node], anchors_per_process: int = 1) -> list[Process]:
 
 
 def service_argv(p: Node, *, scenario: str, run_id: str, speed: str, router: str,
-                 overrides=(), secure: str | None = None, secure_mode: str | None = None
-                 ) -> list[str]:
+                 overrides: Iterable[str] = (), secure: str | None = None,
+                 secure_mode: str | None = None) -> list[str]:
     """The flags a process is started with (the same for the runner and compose)."""
     sec = [] if secure is None else ["--secure", secure]
     if secure is not None and secure_mode is not None:
