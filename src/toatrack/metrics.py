@@ -9,6 +9,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 def rmse(errors_sq: Sequence[float] | np.ndarray) -> float | None:
@@ -55,7 +56,7 @@ def accuracy_block(target_sq: np.ndarray, mobile_sq: np.ndarray, capture: int | 
     }
 
 
-def nees(error, cov) -> float | None:
+def nees(error: ArrayLike, cov: ArrayLike | None) -> float | None:
     """Normalised estimation error squared e' C^-1 e: how many (squared) sigmas of the
     tracker's own covariance the error is. None without a covariance, or with one that is
     not positive definite (an honest tracker never reports that)."""

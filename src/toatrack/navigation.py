@@ -56,6 +56,7 @@ import dataclasses
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .model import Estimate, VelocityCommand
 from .scenario import NavigationSpec, Scenario
@@ -67,7 +68,7 @@ def wrap_angle(a: float) -> float:
     return float(math.atan2(math.sin(a), math.cos(a)))
 
 
-def position_cov(cov, dim: int) -> np.ndarray | None:
+def position_cov(cov: ArrayLike | None, dim: int) -> np.ndarray | None:
     """The estimate's target covariance if it is a usable (dim, dim) symmetric PSD matrix,
     else None: a malformed covariance must not stop the sensor."""
     if cov is None:

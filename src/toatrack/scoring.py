@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import metrics
 from .model import TARGET_ID, Estimate
@@ -66,7 +67,7 @@ def estimate_parts(est: Estimate) -> list[tuple[str, np.ndarray, np.ndarray | No
     return out
 
 
-def sigma(cov) -> float | None:
+def sigma(cov: ArrayLike | None) -> float | None:
     """sqrt(trace C), the covariance's 1-sigma radius; None without a usable covariance."""
     if cov is None:
         return None
@@ -74,7 +75,8 @@ def sigma(cov) -> float | None:
     return math.sqrt(tr) if math.isfinite(tr) and tr >= 0 else None
 
 
-def score(epoch: int, emitter: str, position, truth, cov=None, sdp=None) -> Scored:
+def score(epoch: int, emitter: str, position: ArrayLike, truth: ArrayLike,
+          cov: ArrayLike | None = None, sdp: ArrayLike | None = None) -> Scored:
     """One pair: the error, its NEES and 1-sigma radius (with cov), the SDP fix's error."""
     p = np.asarray(position, dtype=float).ravel()
     t = np.asarray(truth, dtype=float).ravel()[: p.size]
@@ -110,7 +112,7 @@ class Join:
         d = self.truths.get(emitter)
         return next(reversed(d.values())) if d else None
 
-    def truth(self, epoch: int, emitter: str, position) -> list[Scored]:
+    def truth(self, epoch: int, emitter: str, position: ArrayLike) -> list[Scored]:
         epoch = int(epoch)
         p = np.asarray(position, dtype=float).ravel()
         d = self.truths.setdefault(emitter, OrderedDict())
@@ -212,7 +214,8 @@ def _none_nan(x: float | None) -> float:
     return np.nan if x is None else float(x)
 
 
-def _fill(a: dict, j: int, est: Estimate, target_truth, mobile_truths: Sequence,
+def _fill(a: dict, j: int, est: Estimate, target_truth: ArrayLike | None,
+          mobile_truths: Sequence,
           mobiles: Sequence[str], latency_s: float | None) -> None:
     """Row j of the arrays from one estimate and the truths of its epoch."""
     dim = a["target_est"].shape[1]

@@ -25,12 +25,18 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..model import EpochData, ToaSample
+
+if TYPE_CHECKING:
+    from .base import TrackerSetup
+
+Reject = Callable[..., None]  # reject(reason, n=1): count samples dropped for `reason`
 
 _RECEIVER = operator.attrgetter("receiver")
 _POSITION = operator.attrgetter("receiver_position")
@@ -114,7 +120,7 @@ class EpochPreparer:
         self._last_epoch: int | None = None
 
     @classmethod
-    def for_setup(cls, setup) -> EpochPreparer:
+    def for_setup(cls, setup: TrackerSetup) -> EpochPreparer:
         return cls(setup.dimension, setup.target, setup.mobile_ids, setup.epoch_interval,
                    setup.min_anchors)
 
@@ -184,7 +190,8 @@ class EpochPreparer:
         return PreparedEpoch(epoch=data.epoch, time=data.time, dt=dt, target=tgt, rows=rows,
                              phi=phi, usable=usable, missing=missing, rejected=rejected)
 
-    def _validate(self, rec: list, pos: list, toa: list, reject):
+    def _validate(self, rec: list, pos: list, toa: list, reject: Reject
+                  ) -> tuple[list, np.ndarray, np.ndarray]:
         """One emitter's anchor samples, in sample order -> (receivers, (n, m) positions,
         (n,) TOAs) of the valid ones, a receiver's first valid sample kept; the rest counted
         by reason. Whole arrays at once; sample by sample only if some position is not an
@@ -218,7 +225,8 @@ class EpochPreparer:
             P, T = P[first], T[first]
         return rec, P, T
 
-    def _validate_each(self, rec: list, pos: list, toa: list, reject):
+    def _validate_each(self, rec: list, pos: list, toa: list, reject: Reject
+                       ) -> tuple[list, np.ndarray, np.ndarray]:
         m = self.dimension
         out_r, out_p, out_t = [], [], []
         seen: set[str] = set()

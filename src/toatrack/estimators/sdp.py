@@ -78,9 +78,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import overload
+from typing import TYPE_CHECKING, Any, overload
 
 import numpy as np
 
@@ -93,6 +93,10 @@ from .epoch import EpochPreparer, PreparedEpoch
 from .registry import EstimatorInfo
 from .sdp_problem import Block, Problem, Solution
 from .sdp_settings import SdpSettings, sdp_settings
+
+if TYPE_CHECKING:
+    from .sdp_clarabel import ClarabelBackend
+    from .sdp_cvxpy import CvxpyBackend
 
 __all__ = ["VARIANTS", "ESTIMATORS", "SdpSettings", "SdpTracker", "make_backend", "sdp_settings"]
 
@@ -157,7 +161,7 @@ class SdpTracker(Estimator):
     """
 
     def __init__(self, setup: TrackerSetup, variant: str = "wmma", *,
-                 capacity: int | None = None, **overrides) -> None:
+                 capacity: int | None = None, **overrides: Any) -> None:
         super().__init__(setup)
         if variant not in VARIANTS:
             raise ValueError(f"unknown SDP variant {variant!r}; choose from {', '.join(VARIANTS)}")
@@ -391,7 +395,7 @@ class SdpTracker(Estimator):
             self._y = y.copy()
         return y, target_predicted
 
-    def _command(self, k: str, controls) -> np.ndarray:
+    def _command(self, k: str, controls: Mapping[str, np.ndarray] | None) -> np.ndarray:
         """The velocity mobile k executed over the last epoch: its command (held by the
         caller when no new one came), capped at its top speed as the vehicle does."""
         u = controls.get(k) if controls else None
@@ -405,7 +409,8 @@ class SdpTracker(Estimator):
                 u = u * (vmax / speed)
         return u
 
-    def _problem(self, blks: list[Block], joint: bool, phi_r=None, phi_w=None) -> Problem:
+    def _problem(self, blks: list[Block], joint: bool, phi_r: np.ndarray | None = None,
+                 phi_w: np.ndarray | None = None) -> Problem:
         S = self.settings
         return Problem(dim=self.setup.dimension, blocks=blks, joint=joint, phi_r=phi_r,
                        phi_w=phi_w, relaxation=S.joint_relaxation if joint else "paper",
@@ -413,7 +418,7 @@ class SdpTracker(Estimator):
                        tiebreak=S.tiebreak if joint else 0.0)
 
 
-def make_backend(settings: SdpSettings, capacity: int = 0):
+def make_backend(settings: SdpSettings, capacity: int = 0) -> ClarabelBackend | CvxpyBackend:
     """The solver backend the settings name (cvxpy imported only here, only if chosen)."""
     if settings.backend == "cvxpy":
         from .sdp_cvxpy import CvxpyBackend
@@ -465,7 +470,7 @@ _LEGACY = {k: k for k in ("box_halfwidth", "mobile_box_halfwidth", "iterations",
                           "tiebreak")}
 
 
-def _factory(variant: str):
+def _factory(variant: str) -> Callable[[TrackerSetup], SdpTracker]:
     def make(setup: TrackerSetup) -> SdpTracker:
         return SdpTracker(setup, variant=variant)
     return make

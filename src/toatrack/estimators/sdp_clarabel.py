@@ -34,10 +34,11 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import clarabel
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .sdp_problem import Problem, Solution, residual_rows
 
@@ -135,7 +136,7 @@ def _build_shape(key: tuple) -> _Shape:
     n_row = 0
     n_ent = 0
 
-    def add(r, c, v, hh):
+    def add(r: ArrayLike, c: ArrayLike, v: ArrayLike, hh: ArrayLike) -> tuple[slice, slice]:
         nonlocal n_row, n_ent
         rows.append(np.asarray(r, dtype=np.int64) + n_row)
         cols.append(np.asarray(c, dtype=np.int64))
@@ -293,7 +294,8 @@ class ClarabelBackend:
             shape = self._shapes[key] = _build_shape(key)
         return shape
 
-    def _solve_rows(self, problem: Problem, rows: list[tuple], slots: tuple[int, ...]):
+    def _solve_rows(self, problem: Problem, rows: list[tuple], slots: tuple[int, ...]
+                    ) -> tuple[Any, _Shape, float]:
         """One Clarabel solve on the given residual rows per block (A_e, b_e, w_e: rows
         times weights, w_e None if already weighted), padded to `slots`. Returns (clarabel
         solution, shape, seconds inside solve())."""
@@ -431,7 +433,8 @@ class ClarabelBackend:
             if not added:
                 return self._result(problem, sol, shape, solver_s, calls)
 
-    def _result(self, problem, sol, shape, solver_s, calls) -> Solution:
+    def _result(self, problem: Problem, sol: Any, shape: _Shape, solver_s: float,
+                calls: int) -> Solution:
         if sol.status != SOLVED:
             status = STATUS_NAMES.get(str(sol.status), str(sol.status))
             return Solution(ok=False, status=f"solver status {status}", solver_s=solver_s,

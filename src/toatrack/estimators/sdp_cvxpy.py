@@ -172,7 +172,7 @@ class CvxpyBackend:
     def n_shapes(self) -> int:
         return len(self.programs)
 
-    def solve(self, problem: Problem, hint=None) -> Solution:
+    def solve(self, problem: Problem, hint: list[np.ndarray] | None = None) -> Solution:
         need = max((len(b.r) for b in problem.blocks), default=0)
         self.capacity = max(self.capacity, need)
         n = len(problem.blocks)

@@ -80,7 +80,8 @@ def residual_rows(blk: Block) -> tuple[np.ndarray, np.ndarray]:
     return A0 * w[:, None], b0 * w
 
 
-def box_rows(box, m: int, linear_box: bool) -> tuple[np.ndarray, np.ndarray]:
+def box_rows(box: tuple[np.ndarray, float] | None, m: int, linear_box: bool
+             ) -> tuple[np.ndarray, np.ndarray]:
     """RLT rows (19) on [y, y_s] (+ the linear box a <= y <= b): B @ [y, y_s] + bb >= 0.
     A disabled box reads 1 >= 0 (keeps every problem strictly feasible and one shape).
     Plain floats: m <= 3, so a few list operations beat a dozen tiny numpy calls."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -110,7 +111,7 @@ def tdoa_fix(anchors: np.ndarray, ranges: np.ndarray, *, init: np.ndarray | None
 
 
 def fix_from_samples(samples: Sequence[ToaSample], signal_speed: float, *,
-                     range_scale: float = 1.0, **kwargs) -> tuple[TdoaFix, int]:
+                     range_scale: float = 1.0, **kwargs: Any) -> tuple[TdoaFix, int]:
     """TDOA fix from the anchor samples of one emitter; returns (fix, anchors used).
 
     Only samples with a known receiver position (anchors) are used; a receiver appearing
