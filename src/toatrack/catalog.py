@@ -7,12 +7,14 @@ hand or by compose) gets its status from the summary alone."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 from .console import _f
 
@@ -164,7 +166,7 @@ HEAD = ("run", "date", "scenario", "estimator", "epochs", "target RMSE m", "capt
         "status")
 
 
-def print_runs(entries: list[RunEntry], out=None) -> None:
+def print_runs(entries: list[RunEntry], out: TextIO | None = None) -> None:
     """The catalogue as a table: rich on a terminal (fitted to its width), plain columns
     elsewhere (one run per line, greppable)."""
     out = out or sys.stdout
@@ -209,7 +211,7 @@ def open_viewer(rrd: Path) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def cmd_runs(args) -> int:
+def cmd_runs(args: argparse.Namespace) -> int:
     try:
         entries = scan(args.dir)
     except CatalogError as exc:
@@ -222,7 +224,7 @@ def cmd_runs(args) -> int:
     return 0
 
 
-def cmd_show(args) -> int:
+def cmd_show(args: argparse.Namespace) -> int:
     from .console import Console
 
     try:

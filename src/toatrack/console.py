@@ -18,11 +18,12 @@ from typing import TYPE_CHECKING, TextIO
 if TYPE_CHECKING:  # rich is imported only when a terminal draws the live display
     from rich.console import Console as RichConsole
     from rich.live import Live
+    from rich.table import Table
 
 LABEL = 17  # the plain summary's label column ("messages estimate")
 
 
-def _f(x, unit: str = "", digits: int = 3) -> str:
+def _f(x: object, unit: str = "", digits: int = 3) -> str:
     if x is None:
         return "-"
     if isinstance(x, float):
@@ -157,7 +158,7 @@ class Console:
     @staticmethod
     def _figure_parts(s: dict) -> tuple[str, str]:
         """(the epoch counts, the current accuracy and latency)."""
-        def num(key, unit, digits):
+        def num(key: str, unit: str, digits: int) -> str:
             v = s.get(key)
             return "-" if v is None else f"{v:.{digits}f} {unit}"
 
@@ -169,7 +170,7 @@ class Console:
     def _figures(self, s: dict) -> str:
         return "  ".join(self._figure_parts(s))
 
-    def _render(self, s: dict):
+    def _render(self, s: dict) -> Table:
         from rich.progress_bar import ProgressBar
         from rich.table import Table
         from rich.text import Text

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +35,7 @@ def decimate(t: np.ndarray, rate: float = RATE_HZ) -> np.ndarray:
     return np.unique(np.clip(np.searchsorted(t, grid), 0, len(t) - 1))
 
 
-def _blueprint():
+def _blueprint() -> Any:  # a rerun Blueprint
     import rerun.blueprint as rrb
 
     return rrb.Blueprint(
@@ -168,7 +169,7 @@ def summary_png(path: str | Path, title: str, anchors: np.ndarray, t: np.ndarray
     return p
 
 
-def _fmt(v) -> str:
+def _fmt(v: object) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
     if isinstance(v, float):
@@ -216,7 +217,7 @@ def write_summary(folder: Path, summary: dict) -> Path:
     return p
 
 
-def _json_safe(o):
+def _json_safe(o: Any) -> Any:
     if isinstance(o, float):
         return o if math.isfinite(o) else None
     if isinstance(o, dict):

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .eventlog import EventLogError, read_eventlog
 
@@ -161,7 +162,8 @@ def _check_ids(a: np.ndarray, b: np.ndarray, n: int, source: str) -> None:
                           "with itself")
 
 
-def _pairs(t, a, b, d, n: int, source: str) -> Pairs:
+def _pairs(t: ArrayLike, a: ArrayLike, b: ArrayLike, d: ArrayLike, n: int, source: str
+           ) -> Pairs:
     t, d = np.asarray(t, float), np.asarray(d, float)
     a, b = np.asarray(a).astype(np.int64), np.asarray(b).astype(np.int64)
     ok = np.isfinite(t) & np.isfinite(d)

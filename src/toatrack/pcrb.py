@@ -60,6 +60,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -70,6 +71,9 @@ from .noise_info import log_density as log_density
 from .noise_info import residual_scores as residual_scores
 from .noise_info import toa_scores as toa_scores
 from .trajectories import Trajectory
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
 
 KINDS = ("exact", "gaussian-surrogate")
 # per-TOA information over (d, t0) at distances d, (N, 2, 2): a FisherTable, or a noise
@@ -172,7 +176,7 @@ def rmse_summary(rmse: np.ndarray) -> float | None:
     return float(math.sqrt(np.mean(r * r)))
 
 
-def pcrb_summary(scenario, kind: str = "exact", *, mobile_paths: np.ndarray | None = None,
+def pcrb_summary(scenario: Scenario, kind: str = "exact", *, mobile_paths: np.ndarray | None = None,
                  process_noise: float | None = None, prior_position_std: float = 10.0,
                  prior_velocity_std: float = 1.0, table_points: int = 160) -> PcrbResult:
     """PCRB of the target position along the scenario's true trajectory.
@@ -235,11 +239,11 @@ def pcrb_summary(scenario, kind: str = "exact", *, mobile_paths: np.ndarray | No
     return PcrbResult(kind, rmse, rmse_summary(rmse), q, note)
 
 
-def pcrb_rmse(scenario, kind: str = "exact", **kwargs) -> np.ndarray:
+def pcrb_rmse(scenario: Scenario, kind: str = "exact", **kwargs: Any) -> np.ndarray:
     """Per-epoch PCRB of the target position, shape (epochs,), metres (NaN if undefined)."""
     return pcrb_summary(scenario, kind, **kwargs).rmse
 
 
-def pcrb_rmse_m(scenario, kind: str = "exact", **kwargs) -> float | None:
+def pcrb_rmse_m(scenario: Scenario, kind: str = "exact", **kwargs: Any) -> float | None:
     """Scalar PCRB sqrt(mean over epochs of trace) for the JSON; None if undefined."""
     return pcrb_summary(scenario, kind, **kwargs).rmse_m

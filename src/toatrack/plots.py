@@ -3,7 +3,9 @@ the PCRB (Fig. 4), RMSE against the multipath level (Fig. 5)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -12,6 +14,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .scenario import Scenario  # noqa: E402
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+    from .scoring import RunScore
 
 
 def _color(name: str) -> str:
@@ -24,7 +31,7 @@ def _color(name: str) -> str:
         return "tab:purple"
 
 
-def plot_trajectories(ax, sc: Scenario, traces: dict) -> None:
+def plot_trajectories(ax: Axes, sc: Scenario, traces: dict) -> None:
     """Fig. 3: anchors, the true target path, each estimator's estimate and mobile paths
     (first Monte Carlo run)."""
     a = sc.anchors
@@ -47,7 +54,7 @@ def plot_trajectories(ax, sc: Scenario, traces: dict) -> None:
     ax.grid(alpha=0.3)
 
 
-def plot_rmse_over_epochs(ax, summaries: dict, pcrb: np.ndarray | None, runs: int) -> None:
+def plot_rmse_over_epochs(ax: Axes, summaries: dict, pcrb: np.ndarray | None, runs: int) -> None:
     """Fig. 4: target RMSE per epoch over the Monte Carlo runs, and the PCRB."""
     for name, block in summaries.items():
         r = np.array([np.nan if x is None else x for x in block["target_rmse_by_epoch_m"]])
@@ -94,7 +101,7 @@ RUN_FIGURE_SIZE = (12.0, 8.0)  # inches; at RUN_FIGURE_DPI: 1200 x 800 pixels
 RUN_FIGURE_DPI = 100
 
 
-def run_figure(path: Path, score, anchors: dict, capture_radius: float | None = None,
+def run_figure(path: Path, score: RunScore, anchors: dict, capture_radius: float | None = None,
                title: str = "") -> None:
     """summary.png of one run (a scoring.RunScore): the map (anchors, true and estimated
     paths), the position error with the tracker's 2-sigma radius where it has a covariance
@@ -102,7 +109,7 @@ def run_figure(path: Path, score, anchors: dict, capture_radius: float | None = 
     latency (or the solve time, offline)."""
     from .recording.layout import COVARIANCE_SIGMAS, emitter_colors
 
-    def rgb(c):
+    def rgb(c: Sequence[float]) -> tuple[float, ...]:
         return tuple(v / 255 for v in c)
 
     fig, axes = plt.subplots(2, 2, figsize=RUN_FIGURE_SIZE)

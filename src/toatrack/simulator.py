@@ -20,6 +20,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,6 +31,9 @@ from .model import TARGET_ID, EpochData, Estimate, VelocityCommand
 from .navigation import navigator_for_scenario
 from .scenario import Scenario
 from .world import World
+
+if TYPE_CHECKING:
+    from .recording import RunRecording
 
 
 @dataclass
@@ -84,7 +88,7 @@ class RunTrace:
 
 
 def simulate_run(sc: Scenario, estimator_name: str, seed: int | None = None,
-                 estimator: Estimator | None = None, recording=None,
+                 estimator: Estimator | None = None, recording: RunRecording | None = None,
                  epochs: int | None = None,
                  observe: Callable[[EpochData, Estimate], None] | None = None,
                  range_offsets: dict[str, float] | None = None) -> RunTrace:
@@ -133,7 +137,9 @@ def simulate_run(sc: Scenario, estimator_name: str, seed: int | None = None,
     return trace
 
 
-def _record_epoch(rec, j, emitters, y, vy, world, data, estimate, cmds) -> None:
+def _record_epoch(rec: RunRecording, j: int, emitters: dict[str, np.ndarray], y: np.ndarray,
+                  vy: np.ndarray, world: World, data: EpochData, estimate: Estimate,
+                  cmds: dict[str, VelocityCommand]) -> None:
     """Log one epoch of the offline run with the recorder service's entity layout."""
     rec.log_truth(j, TARGET_ID, y, vy)
     for k, z in emitters.items():

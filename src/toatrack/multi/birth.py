@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..estimators.kalman import tdoa_fix
+from ..estimators.likelihood import Likelihood
 from .associate import Context, Scan, evidence
 from .toalik import median_error
 from .tracks import Prior
@@ -71,8 +72,8 @@ def _base_anchors(counts: dict[int, int], positions: np.ndarray, m: int,
     return None
 
 
-def _solve(A: np.ndarray, rho: np.ndarray, lik, iters: int = 2) -> tuple[np.ndarray, np.ndarray,
-                                                                         np.ndarray]:
+def _solve(A: np.ndarray, rho: np.ndarray, lik: Likelihood, iters: int = 2
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Batch closed form + Gauss-Newton for tuples: A (T, k, m) receivers, rho (T, k),
     k >= m + 2.
     Returns (y (T, m), b (T,), ok (T,))."""
@@ -104,7 +105,7 @@ def _solve(A: np.ndarray, rho: np.ndarray, lik, iters: int = 2) -> tuple[np.ndar
     return y + c[:, 0, :], b, ok
 
 
-def _fix_cov(lik, pos: np.ndarray, y: np.ndarray) -> np.ndarray:
+def _fix_cov(lik: Likelihood, pos: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Position-and-offset covariance of a fix from rows at `pos` (k, m): (J' W J)^-1."""
     diff = y - pos
     d = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)

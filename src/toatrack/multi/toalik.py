@@ -29,14 +29,15 @@ import math
 import numpy as np
 from scipy import optimize, special
 
-from ..estimators.likelihood import SkewNormal, StudentT, UniformMultipath
+from ..estimators.likelihood import Likelihood, SkewNormal, StudentT, UniformMultipath
 
 _LOG2 = math.log(2.0)
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _SQRT12 = math.sqrt(12.0)
 
 
-def logpdf(lik, e: np.ndarray, d: np.ndarray, extra_var: np.ndarray | float) -> np.ndarray:
+def logpdf(lik: Likelihood, e: np.ndarray, d: np.ndarray, extra_var: np.ndarray | float
+           ) -> np.ndarray:
     """log density of the range error e at distance d with independent Gaussian variance
     `extra_var` added (prediction and offset uncertainty), vectorised."""
     e = np.asarray(e, dtype=float)
@@ -68,7 +69,7 @@ def logpdf(lik, e: np.ndarray, d: np.ndarray, extra_var: np.ndarray | float) -> 
     return -0.5 * r * r / v - 0.5 * np.log(v) - _LOG_SQRT_2PI
 
 
-def median_error(lik, d: np.ndarray) -> np.ndarray:
+def median_error(lik: Likelihood, d: np.ndarray) -> np.ndarray:
     return np.asarray(lik.median(d), dtype=float) * np.ones_like(d)
 
 
@@ -81,7 +82,7 @@ class OffsetPosterior:
         self.b, self.var, self.log_evidence, self.evaluations = b, var, log_evidence, evaluations
 
 
-def _mixture(lik, beta: np.ndarray, d: np.ndarray, v: np.ndarray, group: np.ndarray,
+def _mixture(lik: Likelihood, beta: np.ndarray, d: np.ndarray, v: np.ndarray, group: np.ndarray,
              n_groups: int, b: np.ndarray, pd: float, lam: float, prior_var: float
              ) -> np.ndarray:
     """L(b) of the module docstring at each candidate b (C,), rows (R,) in `group`s."""
@@ -92,7 +93,7 @@ def _mixture(lik, beta: np.ndarray, d: np.ndarray, v: np.ndarray, group: np.ndar
     return np.log((1.0 - pd) + per).sum(axis=1) - 0.5 * b * b / prior_var
 
 
-def offset_posterior(lik, beta: np.ndarray, d: np.ndarray, v: np.ndarray,
+def offset_posterior(lik: Likelihood, beta: np.ndarray, d: np.ndarray, v: np.ndarray,
                      group: np.ndarray, n_groups: int, pd: float, lam: float,
                      prior_var: float, candidates: np.ndarray | None = None
                      ) -> OffsetPosterior | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 from collections.abc import Callable, Iterable
+from types import FrameType
 from typing import Any, Protocol
 
 
@@ -26,7 +27,7 @@ def install_close_on_signal(
     """
     previous: dict[int, Any] = {}
 
-    def handler(signum, frame):
+    def handler(signum: int, frame: FrameType | None) -> None:
         rec.close(stop={"reason": "signal", "signal": int(signum)})
         prev = previous.get(signum)
         if callable(prev):

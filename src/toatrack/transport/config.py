@@ -92,7 +92,8 @@ SECURE_KEYS = (*(f"transport/link/tls/{k}" for k in TLS_KEYS), "transport/link/p
                "access_control")
 
 
-def secure_identity(directory: Path | str | None, service: str, ident: str | int):
+def secure_identity(directory: Path | str | None, service: str, ident: str | int
+                    ) -> Identity | None:
     """The Identity (identity.py, security.Identity) of `service/ident` in a --secure
     directory (None: insecure)."""
     if directory is None:
@@ -190,7 +191,7 @@ def _cfg_pair(text: str) -> tuple[str, str]:
 
 def zenoh_config(mode: str = "peer", connect: Iterable[str] | None = None,
                  listen: Iterable[str] | None = None, config_file: Path | None = None,
-                 lease_ms: int | None = None, secure=None,
+                 lease_ms: int | None = None, secure: Identity | None = None,
                  secure_mode: str = SECURE_CLIENT,
                  cfg: Iterable[tuple[str, str]] | None = None) -> zenoh.Config:
     """The session config: the file (if any) with `config_values` inserted, then the

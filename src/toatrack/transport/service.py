@@ -12,7 +12,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable
-from types import TracebackType
+from types import FrameType, TracebackType
 
 import zenoh
 
@@ -100,7 +100,7 @@ class Service:
         if not first:
             return
 
-        def handler(signum, _frame) -> None:
+        def handler(signum: int, _frame: FrameType | None) -> None:
             for svc in list(Service._in_process):
                 svc._on_signal(signum)
 

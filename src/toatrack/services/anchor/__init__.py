@@ -9,6 +9,7 @@ import heapq
 import math
 import threading
 import time
+from typing import Any
 
 import numpy as np
 
@@ -96,7 +97,7 @@ class DelayQueue:
         self._n = 0
         self._cv = threading.Condition()
 
-    def push(self, due: float, item) -> None:
+    def push(self, due: float, item: Any) -> None:
         with self._cv:
             heapq.heappush(self._heap, (due, self._n, item))
             self._n += 1

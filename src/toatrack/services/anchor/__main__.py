@@ -10,14 +10,19 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import math
 import sys
 import time
+from typing import TYPE_CHECKING, Any
 
 from ... import messages, transport
 from .. import base_parser, check_secure, default_wait, load
 from ..state import DataPublishers
 from . import JITTERS, AnchorSensor, DelayModel, DelayQueue, delay_seed
+
+if TYPE_CHECKING:
+    from ...scenario import Scenario
 
 WAIT_S = 0.5  # longest wait in the release loop (a stop wakes it at once)
 
@@ -42,7 +47,7 @@ def parse_ids(text: str) -> list[int]:
     return sorted(out)
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     p = base_parser("anchor", __doc__)
     p.add_argument("--ids", type=parse_ids, default=None, metavar="IDS",
                    help="host several anchors in this process: '1,2,3', '0-4' or '0-4,7' "
@@ -100,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
                                              default_wait(sc, "anchor", svc.ident)),
                          args.wait_timeout)
         for svc, _sensor, state, _sub in anchors:
-            svc.ready(lambda state=state: dict(state))
+            svc.ready(functools.partial(dict, state))  # a copy of its state per query
         for a in anchors:
             a[0].on_stop.append(queue.wake)
         while all(a[0].running() for a in anchors):
@@ -118,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def start_anchor(svc: transport.Service, sc, args, index: int, queue: DelayQueue):
+def start_anchor(svc: transport.Service, sc: Scenario, args: argparse.Namespace, index: int,
+                 queue: DelayQueue) -> tuple[transport.Service, AnchorSensor, dict, Any]:
     """One anchor of this process: its sensor, delay stream and subscriber."""
     sensor = AnchorSensor(sc, index, svc.run, seed=args.seed)
     for ident, metres in args.offset:
@@ -131,7 +137,7 @@ def start_anchor(svc: transport.Service, sc, args, index: int, queue: DelayQueue
     sensor.warm_up()
     state = {"published": 0, "last_epoch": -1, "position": sensor.position.tolist()}
 
-    def on_emission(em: messages.Emission, _sample) -> None:
+    def on_emission(em: messages.Emission, _sample: Any) -> None:
         queue.push(time.time() + delays.draw(), (svc, sensor.measure(em), state))
 
     sub = svc.session.declare_subscriber(

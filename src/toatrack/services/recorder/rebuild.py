@@ -91,7 +91,7 @@ def _note_rows(data: RecordingData, src: Path) -> None:
             data.commands.update((mobile, j) for j in epochs)
 
 
-def read_recording(path) -> RecordingData:
+def read_recording(path: files.Where) -> RecordingData:
     """Every segment of the recording at `path` (a segment, the first one, or the run
     directory), a damaged one read through a repaired copy."""
     from rerun.chunk import RrdReader
@@ -132,8 +132,8 @@ def read_recording(path) -> RecordingData:
     return data
 
 
-def summarize_recording(path, *, repaired: list | None = None) -> tuple[dict, RunSummary,
-                                                                        dict]:
+def summarize_recording(path: files.Where, *, repaired: list | None = None
+                        ) -> tuple[dict, RunSummary, dict]:
     """(summary, bookkeeping, run facts) from the recording alone; nothing is written."""
     data = read_recording(path)
     rs = data.run_summary()
@@ -143,7 +143,7 @@ def summarize_recording(path, *, repaired: list | None = None) -> tuple[dict, Ru
     return s, rs, data.info
 
 
-def rebuild(path, *, write: bool = True, png: bool = True, repair: bool = True) -> dict:
+def rebuild(path: Path | str, *, write: bool = True, png: bool = True, repair: bool = True) -> dict:
     """Repair every segment of the recording at `path` (a run directory or an .rrd), rebuild
     summary.json from it and, with `write`, write summary.json and summary.png next to the
     first segment. Returns the summary; its `recording` block says what was repaired

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from ...flights import FlightError, load_flight
 from . import end_key, publish, truth_key
@@ -83,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         pub_truth = session.declare_publisher(truth_key(run),
                                               encoding=messages.ENCODINGS[messages.EMISSION])
 
-        def put(kind, msg, _sent) -> None:
+        def put(kind: str, msg: Any, _sent: float) -> None:
             if kind == "tdoa":
                 pub_pair.put(pair_messages.encode(msg))
             else:

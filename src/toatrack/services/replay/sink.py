@@ -41,10 +41,10 @@ def main(argv: list[str] | None = None) -> int:
     lat_pair: list[float] = []
     lat_est: list[float] = []
 
-    def on_pair(s) -> None:
+    def on_pair(s: zenoh.Sample) -> None:
         inbox.put((time.time(), bytes(s.payload)))
 
-    def on_truth(s) -> None:
+    def on_truth(s: zenoh.Sample) -> None:
         try:
             m = messages.decode(messages.EMISSION, bytes(s.payload), run)
             assert isinstance(m, messages.Emission)

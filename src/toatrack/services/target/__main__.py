@@ -8,6 +8,7 @@ compose's --abort-on-container-exit stops the run."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
@@ -18,7 +19,7 @@ from ..state import data_publisher
 from . import TargetEmitter
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     p = base_parser("target", __doc__)
     p.add_argument("--epochs", type=int, default=None, help="default: the scenario's")
     p.add_argument("--seed", type=int, default=None, help="default: the scenario's")
