@@ -16,15 +16,14 @@ import weakref
 from collections import OrderedDict
 from collections.abc import Iterable
 from pathlib import Path
-from types import TracebackType
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import ArrayLike
 
-from .. import messages
+from .. import messages, model
 from ..model import TARGET_ID
 from ..scoring import Join, Scored, estimate_parts
 from . import layout as L
@@ -34,9 +33,6 @@ from .columns import Archetypes, Columns
 from .events import RateLimit, StatusEvents
 from .styles import Styler
 from .viewer import DEFAULT_VIEWER_PORT, spawn_viewer, viewer_url
-
-if TYPE_CHECKING:
-    from .. import model
 
 _LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 
@@ -223,7 +219,7 @@ class RunRecording:
         self._row(L.EVENTS, "text", epoch, wall, (text, lvl))
         self.counts["event"] += 1
 
-    def _covariance(self, base: str, epoch: int, wall: float | None, center: np.ndarray,
+    def _covariance(self, base: str, epoch: int, wall: float | None, center: ArrayLike,
                     cov: ArrayLike) -> None:
         if self.dimension == 3:
             e = L.ellipsoid(cov)
@@ -261,8 +257,7 @@ class RunRecording:
                       payload if payload is not None else messages.encode(msg), wall_time)
 
     def log_truth(self, epoch: int, emitter: str, position: ArrayLike,
-                  velocity: ArrayLike | None = None,
-                  wall_time: float | None = None,
+                  velocity: ArrayLike | None = None, wall_time: float | None = None,
                   message: messages.Emission | None = None) -> None:
         """True position of an emitter ("target/0", "mobile/k") at `epoch`: point + trail.
 
@@ -321,9 +316,8 @@ class RunRecording:
                            f"epoch {epoch}: late TOA from {receiver} for {emitter}{more}", "WARN")
 
     def log_estimate(self, epoch: int, estimate: model.Estimate,
-                     truth_target: ArrayLike | None = None,
-                     truth_mobiles: dict | None = None, latency_s: float | None = None,
-                     wall_time: float | None = None,
+                     truth_target: ArrayLike | None = None, truth_mobiles: dict | None = None,
+                     latency_s: float | None = None, wall_time: float | None = None,
                      message: messages.EstimateMsg | None = None) -> None:
         """Fusion output: target and mobile estimates (points + trails, covariance ellipses,
         SDP fixes), their errors against truth (given, or logged earlier for this epoch, or
@@ -496,8 +490,7 @@ class RunRecording:
     def __enter__(self) -> RunRecording:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
