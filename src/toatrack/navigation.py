@@ -56,6 +56,7 @@ import dataclasses
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .model import Estimate, VelocityCommand
 from .scenario import NavigationSpec, Scenario
@@ -67,7 +68,7 @@ def wrap_angle(a: float) -> float:
     return float(math.atan2(math.sin(a), math.cos(a)))
 
 
-def position_cov(cov, dim: int) -> np.ndarray | None:
+def position_cov(cov: ArrayLike | None, dim: int) -> np.ndarray | None:
     """The estimate's target covariance if it is a usable (dim, dim) symmetric PSD matrix,
     else None: a malformed covariance must not stop the sensor."""
     if cov is None:
@@ -108,7 +109,7 @@ class CubicNavigator:
     law = "cubic"
 
     def __init__(self, spec: NavigationSpec, epoch_interval: float,
-                 max_speeds: dict[str, float]):
+                 max_speeds: dict[str, float]) -> None:
         self.spec = spec
         self.dt = float(epoch_interval)
         self.max_speeds = dict(max_speeds)
@@ -194,7 +195,7 @@ class VelocitySmoother:
     one (Kalman's) over a few; the meeting point, tau seconds ahead, needs it: its error
     is tau times the velocity's. On exact velocities it changes nothing measurable."""
 
-    def __init__(self, accel: float, dt: float, memory: float = 0.1):
+    def __init__(self, accel: float, dt: float, memory: float = 0.1) -> None:
         self.q = (accel * dt) ** 2
         self.memory = memory
         self.reset()
@@ -234,7 +235,7 @@ class InterceptNavigator(CubicNavigator):
     law = "intercept"
 
     def __init__(self, spec: NavigationSpec, epoch_interval: float,
-                 max_speeds: dict[str, float]):
+                 max_speeds: dict[str, float]) -> None:
         super().__init__(spec, epoch_interval, max_speeds)
         self.smoother = VelocitySmoother(spec.intercept_accel, self.dt)
 
