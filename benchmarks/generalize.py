@@ -74,7 +74,9 @@ def _timed_run(sc: Scenario, name: str, seed: int, est) -> tuple[dict, object]:
     if not sc.mobiles or sc.navigation.mode != "capture":
         row["capture_epoch"] = None
     err = np.sqrt(s.target_sq)
-    row.update({"max_error_m": float(np.nanmax(err)), "final_error_m": float(err[-1]),
+    finite = err[np.isfinite(err)]  # an estimator with no track yet may report NaN
+    row.update({"max_error_m": float(finite.max()) if len(finite) else None,
+                "final_error_m": float(err[-1]) if np.isfinite(err[-1]) else None,
                 "cpu_ms_p50": 1e3 * float(np.median(cpu)),
                 "nonfinite": int(np.sum(~np.isfinite(s.target_sq)))})
     return row, tr
@@ -393,13 +395,15 @@ def run_all(tasks: list[dict], workers: int, deadline: float | None, json_out: P
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futs = {pool.submit(run_scene, t) for t in tasks}
-            for f in as_completed(futs):
-                finished(f.result())
-                if deadline is not None and time.time() > deadline:
-                    print("time budget reached: cancelling the rest", file=sys.stderr)
-                    for g in futs:
-                        g.cancel()
-                    break
+            try:
+                for f in as_completed(futs):
+                    finished(f.result())
+                    if deadline is not None and time.time() > deadline:
+                        print("time budget reached: cancelling the rest", file=sys.stderr)
+                        break
+            finally:  # also on an error: the pool's exit would otherwise run every
+                for g in futs:  # scene left before the error surfaces
+                    g.cancel()
     order = {(t["family"], t["seed"]): i for i, t in enumerate(tasks)}
     return sorted(done, key=lambda s: order[(s["family"], s["scene_seed"])])
 
