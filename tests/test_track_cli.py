@@ -80,3 +80,21 @@ def test_bad_logs_exit_2_with_one_line(flight, tmp_path, capsys):
     assert main(["track", str(log), "--anchors", str(npz), "--set", "gate=-1",
                  "--out", str(tmp_path)]) == 2
     assert "gate" in capsys.readouterr().err
+
+
+def test_replay_refuses_bad_settings_and_run_ids_before_starting_anything(flight, tmp_path,
+                                                                        capsys):
+    # said in one line with exit 2, before a session or a process exists: a bad setting
+    # had killed the replay's fusion with a traceback mid-run and left the replay
+    # waiting 120 s; a run id with a '.' had every pair dropped as bad-value
+    log, npz, _ = flight
+    nested = tmp_path / "nested.json"  # the benchmark's file, keyed by tracker
+    nested.write_text(json.dumps({"map": {"gate": 3.0}}))
+    for extra, words in ((["--settings", str(nested)], "unknown field"),
+                         (["--set", "gate=-1"], "gate"),
+                         (["--run", "traj1-x1.5"], "run id")):
+        assert main(["replay", str(log), "--anchors", str(npz), "--out", str(tmp_path),
+                     *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and err.startswith("toatrack replay: ") and "\n" not in err
+    assert not list(tmp_path.glob("*/summary.json"))

@@ -54,7 +54,12 @@ class PairFusionNode:
         self.lat_pair.append(arrived - msg.sent)
         self._last_sent = msg.sent  # a batch closes on the next batch's first pair
         c0 = time.thread_time()
-        rows = self.core.take(msg)
+        try:
+            rows = self.core.take(msg)
+        except Exception as exc:  # a tracker's bug: counted, logged once, the pair dropped
+            self.drops.error(pair_messages.KIND, "handler-error", exc,
+                             pair_messages.key(self.run))
+            rows = []
         self.cpu_s += time.thread_time() - c0
         return self._estimates(rows)
 

@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from ... import messages, pair_messages
+    from ...estimators.pair_trackers import make_tracker
     from ...flight_cli import load_settings, parse_sets, start_time
 
     args = build_parser().parse_args(argv)
@@ -51,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         start = start_time(flight, args.start)
         settings = load_settings(args.settings)
         settings.update(parse_sets(args.set))
+        make_tracker(args.tracker, flight.anchors, settings)  # a bad setting: said here
+        if args.run is not None and not messages.RUN_ID_RE.match(args.run):
+            raise ValueError(f"--run {args.run!r}: a run id is 1-64 letters, digits or '-'")
         if not args.speed > 0:
             raise FlightError(f"--speed must be > 0, got {args.speed}")
     except (FlightError, ValueError) as exc:
@@ -98,8 +102,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({n / max(time.time() - t0, 1e-9):.0f} /s) at {args.speed:g}x", flush=True)
         time.sleep(0.2)
         session.put(end_key(run), b"end")
-        rc = procs["recorder"].wait(timeout=120)
-        return rc or procs["fusion"].wait(timeout=30)
+        return _wait(procs, timeout=120.0)
     finally:
         for p in procs.values():  # by their PIDs, also on an error above
             if p.poll() is None:
@@ -107,6 +110,24 @@ def main(argv: list[str] | None = None) -> int:
                 p.wait(timeout=10)
         sub.undeclare()
         session.close()
+
+
+def _wait(procs: dict[str, subprocess.Popen], timeout: float) -> int:
+    """The recorder's exit status once it has written the run; 1 with one line if fusion
+    or the recorder fails or the recorder is not done within `timeout` s."""
+    end = time.time() + timeout
+    while time.time() < end:
+        rec, fus = procs["recorder"].poll(), procs["fusion"].poll()
+        if rec is not None:
+            return rec or (fus or 0)
+        if fus:  # fusion died: the recorder would wait for it forever
+            print(f"toatrack replay: fusion exited with {fus} before the end; no run "
+                  "written", file=sys.stderr)
+            return 1
+        time.sleep(0.1)
+    print(f"toatrack replay: the recorder did not finish within {timeout:.0f} s",
+          file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":
