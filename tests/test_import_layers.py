@@ -16,7 +16,7 @@ spec.loader.exec_module(import_graph)
 
 # Edges up the layers still there, (importer, imported): each a known debt, not a licence.
 KNOWN_BACK_EDGES = {
-    ("toatrack.scenario", "toatrack.noise_models"),  # [noise.uwb] is noise_models.UwbNoise
+    ("toatrack.scenario.sections", "toatrack.noise_models"),  # [noise.uwb] is noise_models.UwbNoise
 }
 
 
