@@ -31,9 +31,7 @@ LAYERS: dict[str, int] = {
     "toatrack.model": 0,
     "toatrack.messages": 0,
     "toatrack.scenario": 0,
-    "toatrack.scenario_data": 0,
     "toatrack.estimator_registry": 0,  # which estimators exist (they register themselves)
-    "toatrack.settings": 0,
     "toatrack.speed": 0,
     "toatrack.flights": 0,  # a recorded flight's data (pairs, anchors, truth)
     "toatrack.eventlog": 0,

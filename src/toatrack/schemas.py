@@ -1,5 +1,6 @@
-"""JSON Schemas generated from the code: one file per wire message (messages.py's Structs)
-and one of the scenario file (scenario.py's Structs, the [estimator] table from the
+"""JSON Schemas generated from the code: one file per wire message (toatrack.messages'
+Structs, the replay's pair kinds) and one of the scenario file (toatrack.scenario's
+Structs, the [estimator] table from the
 estimator registry's built-ins), so the docs cannot drift from what the decoders accept.
 
     python -m toatrack.schemas docs/schemas           # (re)write them
