@@ -374,3 +374,17 @@ def test_reported_covariance_keeps_the_fixed_link_bias_floor():
         floor = 0.15 ** 2 * np.linalg.inv(U.T @ U)
         low = np.linalg.eigvalsh(o.position_cov - floor).min()
         assert low > -0.05 * np.linalg.eigvalsh(floor).min(), (j, low)
+
+
+def test_a_track_that_followed_its_prediction_past_a_reversal_is_re_started():
+    # generated corridor, tuning scene 24, run 0: the target reverses at the corridor's
+    # end (epoch 65); the track went on along its old velocity, gated the rows that
+    # disagreed as outliers and kept an innovation of 1-7 on the rest: 4.6 m off by epoch
+    # 88, never re-started. The fit test (the kept rows' scores against their chi-square
+    # quantile) re-starts it: measured <= 0.16 m over epochs 60-110
+    from toatrack.scenes import generate
+
+    sc = resolve_study(generate("corridor", 24).with_overrides(["epochs=110"]), ["map"])
+    tr = simulate_run(sc, "map", sc.seed)
+    err = np.sqrt(tr.target_sq_err)
+    assert float(err[60:].max()) < 0.5, np.round(err[60:], 2)

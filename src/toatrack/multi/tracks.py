@@ -16,6 +16,7 @@ import dataclasses
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
 from ..estimators.base import Estimator, TrackerSetup
@@ -156,6 +157,11 @@ def filter_factory(sc: Scenario, name: str, seed: int | None) -> FilterFactory:
     info = get(name)
     rsc = resolved(sc, [name])
     settings = rsc.estimator_settings(name)
+    if len(sc.targets or []) > 1 and hasattr(settings, "fit_test"):
+        # map's fit test re-starts a track whose rows do not fit it; here the association
+        # chose the rows, and a re-start from them can land on another emitter (multi4,
+        # seed 11: a track lost at epoch 8); the bank's deleter and birth handle a lost one
+        settings = msgspec.structs.replace(settings, fit_test=1.0)
     base = TrackerSetup.from_scenario(rsc, settings)
 
     def make(emitter: str) -> Estimator:

@@ -140,6 +140,27 @@ class InnovationTest:
         return any(v > g2 for v in nis.values())
 
 
+@dataclass(frozen=True)
+class FitTest:
+    """A fit whose kept rows (the links not left out) do not fit it: their truncated squared
+    normal scores at the posterior sum past their chi-square `quantile`. The track may
+    have followed its own prediction past a manoeuvre, gating the rows that disagree as
+    outliers while the innovation of the few it kept stays small (a generated corridor's
+    reversal at its end: 4.6 m off over 25 epochs, tuning scene 24); then a re-start is
+    tried. 1 turns it off."""
+
+    quantile: float
+    gate: float  # the outlier gate (scores are truncated there, as in RobustFit.cost)
+
+    def fails(self, z: np.ndarray, keep: np.ndarray) -> bool:
+        n = int(keep.sum())
+        if self.quantile >= 1.0 or n == 0:
+            return False
+        zk = z[keep]
+        cost = float(np.minimum(zk * zk, self.gate ** 2).sum())
+        return cost > float(chdtri(n, 1.0 - self.quantile))
+
+
 @dataclass
 class ConsistencyScale:
     """How much larger the errors are than the fit's curvature says: an exponential

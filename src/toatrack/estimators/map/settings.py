@@ -84,6 +84,11 @@ class MapSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_on
         "against the prediction, chi-square with m dof) exceeds this quantile, the "
         "prediction's target covariance is scaled by innovation / m and the MAP refitted "
         "(a turn the CV model missed); 1 turns it off"))] = 0.99
+    fit_test: Annotated[float, _M(gt=0, le=1, description=(
+        "a fit whose kept rows' truncated squared normal scores at the posterior sum past "
+        "their chi-square quantile `fit_test` is suspect: a re-start is tried (a track that "
+        "followed its prediction past a manoeuvre, gating the rows that disagree); 1 turns "
+        "it off"))] = 0.999
     restart_margin: Annotated[float, _M(ge=0, description=(
         "a suspected track is re-started from a prior-free fix (SDP or TDOA) when that lowers "
         "the rows' truncated squared normal scores by more than this"))] = 8.0

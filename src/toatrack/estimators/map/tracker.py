@@ -18,6 +18,7 @@ from ..likelihood import likelihood_for
 from ..sdp import SdpTracker
 from .policies import (
     ConsistencyScale,
+    FitTest,
     InnovationTest,
     LinkDetector,
     ManeuverAdaptation,
@@ -80,6 +81,7 @@ class MapTracker(Estimator):
         self.posterior_gate = PosteriorGate(S.outlier_gate, S.max_rejections,
                                             setup.min_anchors)
         self.innovation = InnovationTest(S.innovation_gate, self.layout)
+        self.fit_test = FitTest(S.fit_test, S.outlier_gate)
         self.maneuver = ManeuverAdaptation(S.maneuver_quantile, self.innovation)
         self.restart = RestartPolicy(S.restart_margin)
         uwb_model = setup.noise is not None and setup.noise.model == "uwb"
@@ -386,6 +388,7 @@ class MapTracker(Estimator):
         if not suspect and len(rows):
             suspect = self.innovation.lost(self.innovation.nis(fit.H, prior.Lam, fit.x, mu,
                                                                P, rows), k)
+        suspect = suspect or self.fit_test.fails(z_raw, keep)
         return RobustFit(fit.x, 0.5 * (Pn + Pn.T), rejected, suspect,
                          int((np.abs(z_raw) <= gate).sum()),
                          float(np.minimum(z_raw * z_raw, gate ** 2).sum()),
