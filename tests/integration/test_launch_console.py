@@ -182,7 +182,11 @@ def test_piped_launch_is_plain_and_the_catalogue_lists_it(tmp_path):
     assert runs.returncode == 0, runs.stderr
     line = next(ln for ln in runs.stdout.splitlines() if ln.startswith("plain-1 "))
     cells = line.split()
-    assert "example1" in cells and summary["fusion"]["estimator"] in cells
+    # the estimator as the launch ran it (summary.json has fusion's own word only if a
+    # health poll reached fusion before this 1.25 s run ended: not always under load)
+    launched = json.loads((tmp_path / "runs" / "plain-1" / "launch.json").read_text())
+    assert "example1" in cells and launched["estimator"] in cells
+    assert summary.get("fusion", {}).get("estimator") in (None, launched["estimator"])
     assert f"{summary['epochs_estimated']}/10" in cells
     assert f"{summary['target_rmse_m']:.3f}" in cells
     assert cells[-1] == "completed"
